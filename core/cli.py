@@ -1,0 +1,53 @@
+"""`debris-twin` command line: one subcommand per stage, each in its own cli_* module.
+
+Every expected failure is a DebrisTwinError, printed as one line naming the file and the problem,
+with a non-zero exit code; tracebacks are for bugs only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from . import __version__
+from .errors import DebrisTwinError
+
+# Each module defines register(subparsers) adding one subcommand whose `func(args) -> int` runs it.
+COMMAND_MODULES = ("cli_measure", "cli_risk", "cli_project")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="debris-twin",
+        description="Semantic digital twin of a jobsite: find wind-borne debris, measure it, rate its risk.",
+    )
+    parser.add_argument("--version", action="version", version=f"debris-twin {__version__}")
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(f".{name}", __package__)
+        except ModuleNotFoundError as exc:
+            if exc.name != f"{__package__}.{name}":
+                raise
+            continue  # a stage not built yet
+        module.register(subparsers)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except DebrisTwinError as exc:
+        print(f"debris-twin {args.command}: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print(f"debris-twin {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
