@@ -1,0 +1,90 @@
+"""`debris-twin measure`: objects, volumes and masses from a labelled cloud."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from .debris_table import MEASURE_COLUMNS, write_table
+from .measure import MeasureParams, MeasureResult, measure_cloud
+from .plyio import PointCloud, read_ply, write_ply
+from .tables import load_classes
+
+# Per-object facts that have no column in debris.csv but that risk needs (a rod's length).
+OBJECT_EXTRAS = ("id", "class_id", "length_m", "width_m", "base", "filled_share")
+STALE_AFTER_MEASURE = ("risk.ply", "heatmap_cat*.png", "heatmap_ke.png")
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "measure",
+        help="find debris objects in a labelled cloud and measure their volumes",
+        description="Find each debris object in a labelled cloud, register the ground and measure the "
+        "object's volume over it (V = GS^2 * sum of heights). Writes OUTDIR/debris.csv and OUTDIR/measured.ply.",
+    )
+    p.add_argument("cloud", type=Path, help="labelled PLY with x, y, z and class per point")
+    p.add_argument("-o", "--outdir", type=Path, required=True, help="output folder")
+    p.add_argument("--grid-size", type=float, default=MeasureParams.grid_size, metavar="M",
+                   help="grid cell size GS in metres (default %(default)s)")  # fmt: skip
+    p.add_argument("--ground", choices=("global", "local"), default="local",
+                   help="base under objects: one robust plane for the site, or a plane fitted to the ground "
+                   "around each object (default %(default)s)")  # fmt: skip
+    p.add_argument("--classes", type=Path, default=None, metavar="FILE", help="class table TOML (default: built-in)")
+    p.set_defaults(func=run)
+
+
+def measured_cloud(cloud: PointCloud, result: MeasureResult) -> PointCloud:
+    out = cloud.with_fields(instance=result.instance, volume=result.volume)
+    out.meta = {
+        "stage": "measure",
+        **result.summary(),
+        "objects": [
+            {k: v for k, v in asdict(o).items() if k in OBJECT_EXTRAS} for o in result.objects
+        ],
+    }
+    return out
+
+
+def table_rows(result: MeasureResult) -> list[dict]:
+    return [
+        {
+            "id": o.id, "class": o.class_name, "n_points": o.n_points, "x": o.x, "y": o.y, "z": o.z,
+            "footprint_m2": o.footprint_m2, "height_m": o.height_m, "volume_m3": o.volume_m3,
+            "volume_err_m3": o.volume_err_m3, "mass_kg": o.mass_kg,
+        }  # fmt: skip
+        for o in result.objects
+    ]
+
+
+def print_table(result: MeasureResult, stream=sys.stdout) -> None:  # noqa: ANN001
+    print(f"{'id':>3} {'class':<16} {'volume m3':>10} {'+-':>7} {'mass kg':>9} {'footprint m2':>12} "
+          f"{'height m':>8}  x, y (m)", file=stream)  # fmt: skip
+    for o in result.objects:
+        print(f"{o.id:>3} {o.class_name:<16} {o.volume_m3:>10.3f} {o.volume_err_m3:>7.3f} {o.mass_kg:>9.1f} "
+              f"{o.footprint_m2:>12.2f} {o.height_m:>8.2f}  {o.x:.1f}, {o.y:.1f}", file=stream)  # fmt: skip
+
+
+def run(args: argparse.Namespace) -> int:
+    classes = load_classes(args.classes)
+    params = MeasureParams(grid_size=args.grid_size, ground=args.ground)
+    cloud = read_ply(args.cloud)
+    result = measure_cloud(cloud, classes, params, where=str(args.cloud), progress=True)
+    # Everything is computed before anything is written: a bad input leaves OUTDIR as it was.
+    outdir: Path = args.outdir
+    write_ply(outdir / "measured.ply", measured_cloud(cloud, result))
+    write_table(outdir / "debris.csv", list(MEASURE_COLUMNS), table_rows(result))
+    for pattern in STALE_AFTER_MEASURE:
+        for stale in outdir.glob(pattern):
+            stale.unlink()
+    for warning in result.warnings:
+        print(f"debris-twin measure: warning: {warning}", file=sys.stderr)
+    n_debris = int(np.count_nonzero(result.instance > 0))
+    print(f"ground: slope {result.ground_plane.slope_deg:.2f} deg, fit rms {result.ground_plane.rms * 100:.1f} cm; "
+          f"{len(result.objects)} objects from {n_debris} of {len(cloud)} points; base: {params.ground}")  # fmt: skip
+    print_table(result)
+    print(f"wrote {outdir / 'debris.csv'} and {outdir / 'measured.ply'}")
+    return 0

@@ -1,0 +1,502 @@
+"""Debris objects and their volumes over the registered ground (Eq. 2: V = GS^2 * sum of heights).
+
+Steps, all on a grid of cell size GS in the ground-registered frame:
+1. Register the ground: RANSAC on the lowest background point of each coarse cell (so roofs of
+   containers and vehicles do not pull it), least squares on all background points near that
+   plane, then the smallest rotation that makes it z = 0. Heights are measured along its normal.
+2. Per cell and class: the top surface is the median of the points within `top_band_m` of the
+   cell's highest point, re-centred twice on that median (side points seen by oblique views do
+   not pull it down, and noise does not push it up); the ground is the same from the lowest.
+3. Footprints: a location belongs to an object of class c when the nearest point seen from above
+   is of class c (walls, points tilted more than 70 degrees, are left out: they stand on the
+   outline) and nearer, in units of the local point spacing, than the nearest ground point.
+   Cell centres decide the cells; outline cells count by the share of 3 x 3 samples inside.
+   Counting every cell that merely holds a point would grow each object by a third of a cell
+   along its whole outline. One-cell gaps are closed and enclosed holes filled. Connected
+   components (8-neighbour) per class are the objects; fragments smaller than
+   `min_object_area_m2` (0.02 m2: 8 cells at 5 cm) or with fewer than `min_object_points` (20)
+   points are dropped as labelling noise. Objects of one class that touch are one object.
+4. Base under each object: `global` is the registered plane; `local` fits a plane (least squares
+   with MAD rejection) to the ground cells in a ring `ring_gap_m`..`ring_gap_m + ring_width_m`
+   around the footprint, widening the ring when it holds too few ground cells and falling back
+   to the global plane (flagged) when even that fails.
+5. Footprint cells without top points (occlusion gaps) take the top of the nearest measured cell.
+
+Uncertainty per object (one standard deviation, independent terms added in quadrature):
+  edge:  (GS / 3) / sqrt(12) * P * h_mean  (the outline is known to a third of a cell; P its length)
+  base:  A * s_base; local: ring-fit RMS / sqrt(n ring cells); global: RMS of the ring's ground
+         around the plane (how far the single plane is from this object's own ground)
+  top:   GS^2 * sqrt(sum over cells of s_cell^2 / n_cell)  (per-cell top estimate noise)
+  fill:  0.5 * GS^2 * sum of heights of filled cells  (an interpolated cell may be off by half)
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from .errors import InputError
+from .ground import Plane, fit_height_plane_robust, fit_plane_ransac
+from .plyio import PointCloud
+from .tables import ClassTable
+
+SUBSAMPLES = 3  # per cell side, for the share of an outline cell inside an object
+
+
+@dataclass(frozen=True)
+class MeasureParams:
+    grid_size: float = 0.05
+    ground: str = "local"  # "local" or "global"
+    top_band_m: float = 0.03
+    ground_tolerance_m: float = 0.10
+    coarse_cell_m: float = 0.5
+    ring_gap_m: float = 0.10
+    ring_width_m: float = 0.50
+    min_ring_cells: int = 12
+    min_object_area_m2: float = 0.02
+    min_object_points: int = 20
+    max_gap_m: float | None = None  # None: one grid cell
+
+    def __post_init__(self) -> None:
+        if not (self.grid_size > 0 and math.isfinite(self.grid_size)):
+            raise InputError(f"--grid-size must be a positive number of metres, got {self.grid_size}")
+        if self.ground not in ("local", "global"):
+            raise InputError(f"--ground must be 'local' or 'global', got {self.ground!r}")
+
+
+@dataclass
+class DebrisObject:
+    id: int
+    class_id: int
+    class_name: str
+    n_points: int
+    x: float
+    y: float
+    z: float
+    footprint_m2: float
+    height_m: float
+    volume_m3: float
+    volume_err_m3: float
+    mass_kg: float
+    base: str  # "local", "global", or "global-fallback"
+    filled_share: float
+    length_m: float  # longest plan dimension (for the flight model of rods)
+    width_m: float
+
+
+@dataclass
+class MeasureResult:
+    objects: list[DebrisObject]
+    instance: np.ndarray  # int32 per point, -1 for none
+    volume: np.ndarray  # float32 per point: its object's volume, 0 for none
+    ground_plane: Plane
+    params: MeasureParams
+    warnings: list[str] = field(default_factory=list)
+
+    def summary(self) -> dict:
+        return {
+            "grid_size_m": self.params.grid_size,
+            "ground": self.params.ground,
+            "ground_slope_deg": round(self.ground_plane.slope_deg, 4),
+            "ground_rms_m": round(self.ground_plane.rms, 5),
+            "n_objects": len(self.objects),
+            "params": asdict(self.params),
+        }
+
+
+def validate_labelled(cloud: PointCloud, classes: ClassTable, where: str) -> None:
+    """Raise a one-line InputError for anything that would make the measurement meaningless."""
+    if len(cloud) == 0:
+        raise InputError(f"{where}: the cloud has no points")
+    if not cloud.has("class"):
+        raise InputError(f"{where}: vertex property 'class' is missing (label the cloud first)")
+    if cloud.meta.get("unscaled"):
+        raise InputError(
+            f"{where}: the reconstruction is not metric (no GPS or control points); "
+            "volumes and energies need a scale"
+        )
+    xyz = cloud.xyz
+    bad = ~np.isfinite(xyz).all(axis=1)
+    if bad.any():
+        raise InputError(
+            f"{where}: {int(bad.sum())} points have non-finite coordinates (first at index {int(np.argmax(bad))})"
+        )
+    cls = np.asarray(cloud.points["class"])
+    if not np.issubdtype(cls.dtype, np.integer):
+        raise InputError(f"{where}: vertex property 'class' must be an integer type, got {cls.dtype}")
+    present = np.unique(cls)
+    unknown = sorted(set(present.tolist()) - set(classes.ids.tolist()))
+    if unknown:
+        raise InputError(f"{where}: class ids {unknown} are not in the class table ({classes.source})")
+    if not (cls == 0).any():
+        raise InputError(f"{where}: no ground: no points of class 0 (background) to register the ground on")
+
+
+def _group_stats(
+    cell: np.ndarray, z: np.ndarray, band: float, from_top: bool
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per occupied cell: (cell ids, band median, band std, band count).
+
+    The band is the points within `band` of the cell's highest (from_top) or lowest point.
+    """
+    key = z if from_top else -z
+    order = np.lexsort((key, cell))
+    cs, ks = cell[order], key[order]
+    starts = np.flatnonzero(np.r_[True, cs[1:] != cs[:-1]])
+    ends = np.r_[starts[1:], len(cs)]
+    group = np.repeat(np.arange(len(starts)), ends - starts)
+    extreme = ks[ends - 1]
+    in_band = ks >= extreme[group] - band
+    count = np.bincount(group, weights=in_band, minlength=len(starts)).astype(np.int64)
+    first = ends - count  # the band is the tail of each sorted group
+    median = 0.5 * (ks[first + (count - 1) // 2] + ks[first + count // 2])
+    # The band hangs from the extreme point, which noise pushes out: its median is biased by
+    # about a noise sigma. Re-centring the window on the median removes that bias.
+    for _ in range(2):
+        in_band = np.abs(ks - median[group]) <= band
+        below = np.bincount(group, weights=ks < median[group] - band, minlength=len(starts)).astype(np.int64)
+        count = np.bincount(group, weights=in_band, minlength=len(starts)).astype(np.int64)
+        first = starts + below
+        median = 0.5 * (ks[first + (count - 1) // 2] + ks[first + count // 2])
+    kb = np.where(in_band, ks, 0.0)
+    mean = np.bincount(group, weights=kb, minlength=len(starts)) / count
+    var = np.bincount(group, weights=kb * kb, minlength=len(starts)) / count - mean**2
+    std = np.sqrt(np.maximum(var, 0.0))
+    if not from_top:
+        median = -median
+    return cs[starts], median, std, count
+
+
+class _Grid:
+    def __init__(self, q: np.ndarray, size: float) -> None:
+        self.size = size
+        self.x0 = math.floor(q[:, 0].min() / size) * size
+        self.y0 = math.floor(q[:, 1].min() / size) * size
+        self.ix = np.floor((q[:, 0] - self.x0) / size).astype(np.int64)
+        self.iy = np.floor((q[:, 1] - self.y0) / size).astype(np.int64)
+        self.nx = int(self.ix.max()) + 1
+        self.ny = int(self.iy.max()) + 1
+        self.cell = self.iy * self.nx + self.ix
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.ny, self.nx
+
+    def raster(self, cells: np.ndarray, values: np.ndarray, fill: float = np.nan) -> np.ndarray:
+        out = np.full(self.ny * self.nx, fill, dtype=np.float64)
+        out[cells] = values
+        return out.reshape(self.shape)
+
+    def centres(self, rows: np.ndarray, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.x0 + (cols + 0.5) * self.size, self.y0 + (rows + 0.5) * self.size
+
+
+def register_ground(xyz: np.ndarray, cls: np.ndarray, params: MeasureParams, where: str) -> Plane:
+    ground = xyz[cls == 0]
+    coarse = params.coarse_cell_m
+    cx = np.floor(ground[:, 0] / coarse).astype(np.int64)
+    cy = np.floor(ground[:, 1] / coarse).astype(np.int64)
+    key = (cy - cy.min()) * (cx.max() - cx.min() + 1) + (cx - cx.min())
+    order = np.lexsort((ground[:, 2], key))
+    first = order[np.r_[True, key[order][1:] != key[order][:-1]]]
+    lowest = ground[first]
+    if len(lowest) < 3:
+        raise InputError(f"{where}: too little ground: background points cover fewer than 3 cells of {coarse} m")
+    plane = fit_plane_ransac(lowest, params.ground_tolerance_m, refine_points=ground)
+    if plane.n_inliers < 3:
+        raise InputError(f"{where}: no ground plane found among the background points")
+    return plane
+
+
+def steep_points(points: np.ndarray, neighbours: int = 10, max_tilt_deg: float = 70.0) -> np.ndarray:
+    """True where the local surface (PCA of the nearest points) is tilted more than max_tilt from level."""
+    from scipy.spatial import cKDTree
+
+    if len(points) <= neighbours:
+        return np.zeros(len(points), dtype=bool)
+    _, index = cKDTree(points).query(points, k=neighbours, workers=-1)
+    nbrs = points[index] - points[index].mean(axis=1, keepdims=True)
+    cov = np.einsum("nki,nkj->nij", nbrs, nbrs)
+    _, vectors = np.linalg.eigh(cov)
+    normal_z = np.abs(vectors[:, 2, 0])  # eigenvector of the smallest eigenvalue
+    return normal_z < np.cos(np.radians(max_tilt_deg))
+
+
+class _PlanClassifier:
+    """Which class a location in plan belongs to: debris or ground, whichever is nearer.
+
+    Distances are measured in units of each side's local point spacing. The top of an object is
+    seen from every pass while the ground beside it is shadowed in some, so the object is the
+    denser side; plain nearest-point rules would move every outline outward towards the sparser
+    ground by a fraction of the spacing, which is several per cent of a girder's width.
+    """
+
+    def __init__(self, debris_xy: np.ndarray, debris_class: np.ndarray, ground_xy: np.ndarray, max_gap: float):
+        from scipy.spatial import cKDTree
+
+        self.max_gap = max_gap
+        self.debris_class = debris_class
+        self.debris = cKDTree(debris_xy) if len(debris_xy) else None
+        self.ground = cKDTree(ground_xy) if len(ground_xy) else None
+        self.debris_spacing = self._spacing(self.debris, debris_xy)
+        self.ground_spacing = self._spacing(self.ground, ground_xy)
+
+    @staticmethod
+    def _spacing(tree: object, xy: np.ndarray, k: int = 4) -> np.ndarray:
+        if tree is None:
+            return np.zeros(0)
+        k = min(k + 1, len(xy))
+        if k < 2:
+            return np.ones(len(xy))
+        distance, _ = tree.query(xy, k=k, workers=-1)
+        return np.maximum(distance[:, 1:].mean(axis=1), 1e-6)
+
+    def __call__(self, xy: np.ndarray) -> np.ndarray:
+        out = np.full(len(xy), -1, dtype=np.int64)
+        if self.debris is None:
+            return out
+        d_debris, i_debris = self.debris.query(xy, k=1, workers=-1)
+        near = d_debris <= self.max_gap
+        if self.ground is None:
+            return np.where(near, self.debris_class[i_debris], -1)
+        d_ground, i_ground = self.ground.query(xy, k=1, workers=-1)
+        debris_wins = d_debris / self.debris_spacing[i_debris] < d_ground / self.ground_spacing[i_ground]
+        out = np.where(d_ground <= self.max_gap, 0, -1)
+        return np.where(near & debris_wins, self.debris_class[i_debris], out)
+
+
+def _perimeter_cells(mask: np.ndarray) -> int:
+    padded = np.pad(mask, 1).astype(np.int8)
+    return int(np.abs(np.diff(padded, axis=0)).sum() + np.abs(np.diff(padded, axis=1)).sum())
+
+
+def _plan_extent(q_xy: np.ndarray) -> tuple[float, float]:
+    """Length and width of a point set along its principal axes in plan."""
+    if len(q_xy) < 2:
+        return 0.0, 0.0
+    centred = q_xy - q_xy.mean(axis=0)
+    _, _, vt = np.linalg.svd(centred, full_matrices=False)
+    along = centred @ vt.T
+    extent = np.percentile(along, 99.5, axis=0) - np.percentile(along, 0.5, axis=0)
+    return float(extent[0]), float(extent[1])
+
+
+def measure_cloud(
+    cloud: PointCloud,
+    classes: ClassTable,
+    params: MeasureParams | None = None,
+    where: str = "cloud",
+    progress: bool = False,
+) -> MeasureResult:
+    """Find each debris object and measure it. `where` names the input in error messages."""
+    from scipy import ndimage
+    from tqdm import tqdm
+
+    params = params or MeasureParams()
+    validate_labelled(cloud, classes, where)
+    gs = params.grid_size
+    xyz = cloud.xyz
+    cls = np.asarray(cloud.points["class"]).astype(np.int64)
+    # Work relative to a point of the cloud: georeferenced coordinates lose digits in products.
+    shift = np.median(xyz[:: max(1, len(xyz) // 10000)], axis=0)
+    local = xyz - shift
+    plane = register_ground(local, cls, params, where)
+    rot = plane.rotation_to_horizontal()
+    q = (local - plane.point) @ rot.T
+    grid = _Grid(q, gs)
+    warnings: list[str] = []
+
+    is_ground = cls == 0
+    g_cells, g_height, _, _ = _group_stats(grid.cell[is_ground], q[is_ground, 2], params.top_band_m, False)
+    ground_height = grid.raster(g_cells, g_height)
+
+    debris_mask = ~is_ground
+    occupied_debris = np.zeros(grid.shape, dtype=bool)
+    occupied_debris.ravel()[np.unique(grid.cell[debris_mask])] = True
+    candidates = ndimage.binary_dilation(occupied_debris, structure=np.ones((3, 3), bool))
+    rows, cols = np.nonzero(candidates)
+    nearest_class = np.full(grid.shape, -1, dtype=np.int64)
+    if len(rows):
+        # Side walls seen by oblique views stand on the outline in plan; left in, they would
+        # claim the cells just outside every object.
+        debris_index = np.flatnonzero(debris_mask)
+        debris_index = debris_index[~steep_points(q[debris_index])]
+        region = ndimage.binary_dilation(candidates, structure=np.ones((3, 3), bool), iterations=2).ravel()
+        ground_index = np.flatnonzero(is_ground & region[grid.cell])
+        max_gap = params.max_gap_m if params.max_gap_m is not None else gs
+        classify = _PlanClassifier(q[debris_index, :2], cls[debris_index], q[ground_index, :2], max_gap)
+        cx, cy = grid.centres(rows, cols)
+        nearest_class[rows, cols] = classify(np.column_stack([cx, cy]))
+        # Outline cells count by the share of their area inside the object (3 x 3 samples),
+        # which takes the outline from a cell's resolution to a third of it.
+        outline = candidates & (
+            ndimage.maximum_filter(nearest_class, size=3) != ndimage.minimum_filter(nearest_class, size=3)
+        )
+        o_rows, o_cols = np.nonzero(outline)
+        ox, oy = grid.centres(o_rows, o_cols)
+        offsets = (np.arange(SUBSAMPLES) - (SUBSAMPLES - 1) / 2) * gs / SUBSAMPLES
+        sx = (ox[:, None, None] + offsets[None, None, :]).repeat(SUBSAMPLES, axis=1)
+        sy = (oy[:, None, None] + offsets[None, :, None]).repeat(SUBSAMPLES, axis=2)
+        sub_class = classify(np.column_stack([sx.ravel(), sy.ravel()])).reshape(len(o_rows), -1)
+    else:
+        o_rows = o_cols = np.zeros(0, dtype=np.int64)
+        sub_class = np.zeros((0, SUBSAMPLES * SUBSAMPLES), dtype=np.int64)
+    # Ring cells must be ground, not the edge of some other debris.
+    debris_halo = ndimage.binary_dilation(occupied_debris, structure=np.ones((3, 3), bool), iterations=2)
+
+    records = []  # (class id, window slices, footprint, volume stuff...)
+    point_object = np.full(len(cloud), -1, dtype=np.int64)  # index into records
+    min_cells = max(1, int(math.ceil(params.min_object_area_m2 / (gs * gs) - 1e-9)))
+    pad = int(math.ceil((params.ring_gap_m + 4 * params.ring_width_m) / gs)) + 2
+
+    for debris in classes.debris:
+        of_class = cls == debris.id
+        if not of_class.any():
+            continue
+        t_cells, t_top, t_std, t_count = _group_stats(grid.cell[of_class], q[of_class, 2], params.top_band_m, True)
+        top = grid.raster(t_cells, t_top)
+        top_var = grid.raster(t_cells, t_std**2 / t_count, 0.0)
+        centre_is_class = nearest_class == debris.id
+        # Closing bridges the one-cell gaps of a sparse cloud along thin objects (a pipe at 4 cm spacing).
+        mask = ndimage.binary_fill_holes(ndimage.binary_closing(centre_is_class, structure=np.ones((3, 3), bool)))
+        labels, n_labels = ndimage.label(mask, structure=np.ones((3, 3), bool))
+        if n_labels == 0:
+            continue
+        coverage = mask.astype(np.float64)
+        share = (sub_class == debris.id).mean(axis=1)
+        filled_hole = (mask & ~centre_is_class)[o_rows, o_cols]
+        coverage[o_rows, o_cols] = np.where(filled_hole, 1.0, share)
+        # Cells just outside a component that still hold part of the object join it, as do the
+        # points of this class in them.
+        spread = ndimage.grey_dilation(labels, size=(3, 3))
+        labels_ext = np.where(labels > 0, labels, np.where(coverage > 0, spread, 0))
+        lab_any = np.where(labels > 0, labels, spread).ravel()
+        point_label = lab_any[grid.cell[of_class]]
+        counts = np.bincount(point_label, minlength=n_labels + 1)
+        areas = np.bincount(labels.ravel(), minlength=n_labels + 1)
+        slices = ndimage.find_objects(labels)
+        class_records = {}
+        for k in tqdm(range(1, n_labels + 1), desc=f"measure {debris.name}", disable=None if progress else True,
+                      leave=False):  # fmt: skip
+            if areas[k] < min_cells or counts[k] < params.min_object_points:
+                continue
+            sl = slices[k - 1]
+            r0 = max(sl[0].start - pad, 0)
+            r1 = min(sl[0].stop + pad, grid.ny)
+            c0 = max(sl[1].start - pad, 0)
+            c1 = min(sl[1].stop + pad, grid.nx)
+            win = (slice(r0, r1), slice(c0, c1))
+            footprint = labels_ext[win] == k
+            weight_w = coverage[win]
+            top_w = top[win]
+            measured = footprint & np.isfinite(top_w)
+            if not measured.any():
+                continue
+            filled = footprint & ~measured
+            top_f = top_w
+            if filled.any():
+                idx = ndimage.distance_transform_edt(~measured, return_distances=False, return_indices=True)
+                top_f = top_w[idx[0], idx[1]]
+            fr, fc = np.nonzero(footprint)
+            fx, fy = grid.centres(fr + r0, fc + c0)
+
+            base_kind = params.ground
+            distance = ndimage.distance_transform_edt(~footprint) * gs
+            ground_w = ground_height[win]
+            usable = np.isfinite(ground_w) & ~debris_halo[win]
+            width = params.ring_width_m
+            for _ in range(3):
+                ring = usable & (distance > params.ring_gap_m) & (distance <= params.ring_gap_m + width)
+                if ring.sum() >= params.min_ring_cells:
+                    break
+                width *= 2
+            n_ring = int(ring.sum())
+            if base_kind == "local" and n_ring >= params.min_ring_cells:
+                rr, rc = np.nonzero(ring)
+                rx, ry = grid.centres(rr + r0, rc + c0)
+                coef, keep, ring_rms = fit_height_plane_robust(rx, ry, ground_w[ring])
+                base = coef[0] * fx + coef[1] * fy + coef[2]
+                s_base = ring_rms / math.sqrt(max(int(keep.sum()), 1))
+            else:
+                if base_kind == "local":
+                    base_kind = "global-fallback"
+                    warnings.append(
+                        f"{debris.name} object near ({fx.mean():.1f}, {fy.mean():.1f}): too little ground "
+                        "around it for a local base; used the global plane"
+                    )
+                base = np.zeros(len(fx))
+                ring_vals = ground_w[ring] if n_ring else np.array([plane.rms])
+                s_base = float(np.sqrt(np.mean(ring_vals**2)))
+            heights = np.maximum(top_f[footprint] - base, 0.0)
+            weights = weight_w[footprint]
+            volume = gs * gs * float((weights * heights).sum())
+            area = gs * gs * float(weights.sum())
+            h_mean = float((weights * heights).sum() / max(weights.sum(), 1e-12))
+            perimeter = _perimeter_cells(footprint) * gs
+            filled_flat = filled[footprint]
+            s_edge = gs / SUBSAMPLES / math.sqrt(12.0) * perimeter * h_mean
+            s_top = gs * gs * math.sqrt(float(top_var[win][measured].sum()))
+            s_fill = 0.5 * gs * gs * float((weights * heights)[filled_flat].sum())
+            s_total = math.sqrt(s_edge**2 + (area * s_base) ** 2 + s_top**2 + s_fill**2)
+            class_records[k] = len(records)
+            records.append(
+                {
+                    "class": debris,
+                    "volume": volume,
+                    "volume_err": s_total,
+                    "area": area,
+                    "height": float(heights.max()),
+                    "base": base_kind,
+                    "filled_share": float(weights[filled_flat].sum() / max(weights.sum(), 1e-12)),
+                }
+            )
+        if class_records:
+            remap = np.full(n_labels + 1, -1, dtype=np.int64)
+            for k, rec_index in class_records.items():
+                remap[k] = rec_index
+            point_object[np.flatnonzero(of_class)] = remap[point_label]
+
+    # Ids rank objects by volume, largest first, so the table reads top-down.
+    order = sorted(range(len(records)), key=lambda i: -records[i]["volume"])
+    final_id = np.full(len(records) + 1, -1, dtype=np.int64)
+    final_id[np.array(order, dtype=np.int64)] = np.arange(1, len(order) + 1)
+    instance = np.where(point_object >= 0, final_id[point_object], -1).astype(np.int32)
+    n_points = np.bincount(instance[instance > 0], minlength=len(records) + 1)
+    sums = np.stack([np.bincount(instance[instance > 0], weights=xyz[instance > 0, a], minlength=len(records) + 1)
+                     for a in range(3)], axis=1)  # fmt: skip
+    objects = []
+    by_instance = np.argsort(instance, kind="stable")
+    bounds = np.searchsorted(instance[by_instance], np.arange(1, len(records) + 2))
+    for new_id, rec_index in enumerate(order, start=1):
+        rec = records[rec_index]
+        members = by_instance[bounds[new_id - 1] : bounds[new_id]]
+        length, width = _plan_extent(q[members, :2])
+        centroid = sums[new_id] / max(n_points[new_id], 1)
+        debris = rec["class"]
+        objects.append(
+            DebrisObject(
+                id=new_id,
+                class_id=debris.id,
+                class_name=debris.name,
+                n_points=int(n_points[new_id]),
+                x=float(centroid[0]),
+                y=float(centroid[1]),
+                z=float(centroid[2]),
+                footprint_m2=rec["area"],
+                height_m=rec["height"],
+                volume_m3=rec["volume"],
+                volume_err_m3=rec["volume_err"],
+                mass_kg=rec["volume"] * debris.bulk_density_kg_m3,
+                base=rec["base"],
+                filled_share=rec["filled_share"],
+                length_m=length,
+                width_m=width,
+            )
+        )
+    volume_lut = np.zeros(len(records) + 1, dtype=np.float64)
+    for obj in objects:
+        volume_lut[obj.id] = obj.volume_m3
+    volume = np.where(instance > 0, volume_lut[np.maximum(instance, 0)], 0.0).astype(np.float32)
+    return MeasureResult(objects, instance, volume, plane, params, warnings)
