@@ -103,7 +103,12 @@ def fit_height_plane_robust(
     (a container's roof, a kerb) that can sit in the ring of ground around an object.
     """
     design = np.column_stack([x, y, np.ones_like(x)])
-    keep = np.ones(len(z), dtype=bool)
+    # Start from the lower half: clutter in a ring is above the ground (a roof, a pallet), and a
+    # first fit through it can tilt far enough that rejection then keeps the clutter.
+    spread = max(1.4826 * float(np.median(np.abs(z - np.median(z)))), min_sigma)
+    keep = z <= np.median(z) + 3.0 * spread
+    if keep.sum() < 3:
+        keep = np.ones(len(z), dtype=bool)
     coef = np.zeros(3)
     for _ in range(rounds):
         coef, *_ = np.linalg.lstsq(design[keep], z[keep], rcond=None)

@@ -7,10 +7,14 @@ Steps, all on a grid of cell size GS in the ground-registered frame:
 2. Per cell and class: the top surface is the median of the points within `top_band_m` of the
    cell's highest point, re-centred twice on that median (side points seen by oblique views do
    not pull it down, and noise does not push it up); the ground is the same from the lowest.
-3. Footprints: a location belongs to an object of class c when the nearest point seen from above
-   is of class c (walls, points tilted more than 70 degrees, are left out: they stand on the
-   outline) and nearer, in units of the local point spacing, than the nearest ground point.
-   Cell centres decide the cells; outline cells count by the share of 3 x 3 samples inside.
+3. Footprints: a location belongs to an object of class c when the nearest debris point is of
+   class c and nearer than the nearest ground point. For objects with walls (boxes, sheets,
+   beams) wall points (tilted more than 70 degrees) are left out, as they stand on the outline,
+   and distances count in units of each side's local plan spacing: the top is seen from every
+   pass and the ground beside it is shadowed in some, and the denser side would otherwise win
+   a fraction of the spacing all along the outline. Round sections (a pipe lying) have no walls
+   and take plain distances. Cells whose centre is on an object count fully; outline cells and
+   cells that hold an object's points count by the share of 3 x 3 samples inside.
    Counting every cell that merely holds a point would grow each object by a third of a cell
    along its whole outline. One-cell gaps are closed and enclosed holes filled. Connected
    components (8-neighbour) per class are the objects; fragments smaller than
@@ -227,30 +231,40 @@ def steep_points(points: np.ndarray, neighbours: int = 10, max_tilt_deg: float =
 class _PlanClassifier:
     """Which class a location in plan belongs to: debris or ground, whichever is nearer.
 
-    Distances are measured in units of each side's local point spacing. The top of an object is
-    seen from every pass while the ground beside it is shadowed in some, so the object is the
-    denser side; plain nearest-point rules would move every outline outward towards the sparser
-    ground by a fraction of the spacing, which is several per cent of a girder's width.
+    For walled objects distances are measured in units of each side's local point spacing. The
+    top of an object is seen from every pass while the ground beside it is shadowed in some, so
+    the object is the denser side; a plain nearest-point rule would move every outline outward
+    towards the sparser ground by a fraction of the spacing, several per cent of a girder's width.
     """
 
-    def __init__(self, debris_xy: np.ndarray, debris_class: np.ndarray, ground_xy: np.ndarray, max_gap: float):
+    def __init__(
+        self,
+        debris_xyz: np.ndarray,
+        debris_class: np.ndarray,
+        debris_walled: np.ndarray,
+        ground_xyz: np.ndarray,
+        max_gap: float,
+    ) -> None:
         from scipy.spatial import cKDTree
 
         self.max_gap = max_gap
         self.debris_class = debris_class
-        self.debris = cKDTree(debris_xy) if len(debris_xy) else None
-        self.ground = cKDTree(ground_xy) if len(ground_xy) else None
-        self.debris_spacing = self._spacing(self.debris, debris_xy)
-        self.ground_spacing = self._spacing(self.ground, ground_xy)
+        self.debris_walled = debris_walled
+        self.debris = cKDTree(debris_xyz[:, :2]) if len(debris_xyz) else None
+        self.ground = cKDTree(ground_xyz[:, :2]) if len(ground_xyz) else None
+        # Spacing in plan: the rim of a wall crowds points onto the outline, and their small
+        # plan spacing is what keeps them from claiming the ground beyond it.
+        self.debris_spacing = self._spacing(debris_xyz[:, :2])
+        self.ground_spacing = self._spacing(ground_xyz[:, :2])
 
     @staticmethod
-    def _spacing(tree: object, xy: np.ndarray, k: int = 4) -> np.ndarray:
-        if tree is None:
-            return np.zeros(0)
-        k = min(k + 1, len(xy))
+    def _spacing(xyz: np.ndarray, k: int = 4) -> np.ndarray:
+        from scipy.spatial import cKDTree
+
+        k = min(k + 1, len(xyz))
         if k < 2:
-            return np.ones(len(xy))
-        distance, _ = tree.query(xy, k=k, workers=-1)
+            return np.ones(len(xyz))
+        distance, _ = cKDTree(xyz).query(xyz, k=k, workers=-1)
         return np.maximum(distance[:, 1:].mean(axis=1), 1e-6)
 
     def __call__(self, xy: np.ndarray) -> np.ndarray:
@@ -262,7 +276,13 @@ class _PlanClassifier:
         if self.ground is None:
             return np.where(near, self.debris_class[i_debris], -1)
         d_ground, i_ground = self.ground.query(xy, k=1, workers=-1)
-        debris_wins = d_debris / self.debris_spacing[i_debris] < d_ground / self.ground_spacing[i_ground]
+        # A pipe's flanks crowd its points in plan as well, but they are its real outline: no
+        # correction there.
+        debris_wins = np.where(
+            self.debris_walled[i_debris],
+            d_debris / self.debris_spacing[i_debris] < d_ground / self.ground_spacing[i_ground],
+            d_debris < d_ground,
+        )
         out = np.where(d_ground <= self.max_gap, 0, -1)
         return np.where(near & debris_wins, self.debris_class[i_debris], out)
 
@@ -321,18 +341,29 @@ def measure_cloud(
     if len(rows):
         # Side walls seen by oblique views stand on the outline in plan; left in, they would
         # claim the cells just outside every object.
+        # Round sections (a pipe lying, envelope fill < 1) have no walls: their steep flanks are
+        # inside the outline, and dropping them would narrow every pipe.
+        walled = np.isin(cls, [c.id for c in classes.debris if c.envelope_fill >= 1.0])
         debris_index = np.flatnonzero(debris_mask)
-        debris_index = debris_index[~steep_points(q[debris_index])]
+        keep = ~(steep_points(q[debris_index]) & walled[debris_index])
+        debris_index = debris_index[keep]
         region = ndimage.binary_dilation(candidates, structure=np.ones((3, 3), bool), iterations=2).ravel()
         ground_index = np.flatnonzero(is_ground & region[grid.cell])
         max_gap = params.max_gap_m if params.max_gap_m is not None else gs
-        classify = _PlanClassifier(q[debris_index, :2], cls[debris_index], q[ground_index, :2], max_gap)
+        classify = _PlanClassifier(
+            q[debris_index], cls[debris_index], walled[debris_index], q[ground_index], max_gap
+        )
         cx, cy = grid.centres(rows, cols)
         nearest_class[rows, cols] = classify(np.column_stack([cx, cy]))
         # Outline cells count by the share of their area inside the object (3 x 3 samples),
         # which takes the outline from a cell's resolution to a third of it.
+        # Sampled too: cells that hold points of an object but whose centre is not on it, the
+        # usual case along a pipe only two cells wide.
+        plan_occupied = np.zeros(grid.shape, dtype=bool)
+        plan_occupied.ravel()[grid.cell[debris_index]] = True
         outline = candidates & (
-            ndimage.maximum_filter(nearest_class, size=3) != ndimage.minimum_filter(nearest_class, size=3)
+            (ndimage.maximum_filter(nearest_class, size=3) != ndimage.minimum_filter(nearest_class, size=3))
+            | (plan_occupied & (nearest_class <= 0))
         )
         o_rows, o_cols = np.nonzero(outline)
         ox, oy = grid.centres(o_rows, o_cols)
@@ -341,6 +372,7 @@ def measure_cloud(
         sy = (oy[:, None, None] + offsets[None, :, None]).repeat(SUBSAMPLES, axis=2)
         sub_class = classify(np.column_stack([sx.ravel(), sy.ravel()])).reshape(len(o_rows), -1)
     else:
+        debris_index = np.zeros(0, dtype=np.int64)
         o_rows = o_cols = np.zeros(0, dtype=np.int64)
         sub_class = np.zeros((0, SUBSAMPLES * SUBSAMPLES), dtype=np.int64)
     # Ring cells must be ground, not the edge of some other debris.
@@ -359,15 +391,18 @@ def measure_cloud(
         top = grid.raster(t_cells, t_top)
         top_var = grid.raster(t_cells, t_std**2 / t_count, 0.0)
         centre_is_class = nearest_class == debris.id
-        # Closing bridges the one-cell gaps of a sparse cloud along thin objects (a pipe at 4 cm spacing).
-        mask = ndimage.binary_fill_holes(ndimage.binary_closing(centre_is_class, structure=np.ones((3, 3), bool)))
+        occupied = np.zeros(grid.shape, dtype=bool)
+        occupied.ravel()[grid.cell[debris_index[cls[debris_index] == debris.id]]] = True
+        # Objects are connected through any cell that holds their points, and closing bridges the
+        # one-cell gaps of a sparse cloud; area comes from the coverage, not from this mask.
+        closed = ndimage.binary_closing(centre_is_class | occupied, structure=np.ones((3, 3), bool))
+        mask = ndimage.binary_fill_holes(closed)
         labels, n_labels = ndimage.label(mask, structure=np.ones((3, 3), bool))
         if n_labels == 0:
             continue
-        coverage = mask.astype(np.float64)
-        share = (sub_class == debris.id).mean(axis=1)
-        filled_hole = (mask & ~centre_is_class)[o_rows, o_cols]
-        coverage[o_rows, o_cols] = np.where(filled_hole, 1.0, share)
+        coverage = centre_is_class.astype(np.float64)
+        coverage[o_rows, o_cols] = (sub_class == debris.id).mean(axis=1)
+        coverage[mask & ~closed] = 1.0  # enclosed holes: unseen, but inside the object
         # Cells just outside a component that still hold part of the object join it, as do the
         # points of this class in them.
         spread = ndimage.grey_dilation(labels, size=(3, 3))
@@ -375,7 +410,7 @@ def measure_cloud(
         lab_any = np.where(labels > 0, labels, spread).ravel()
         point_label = lab_any[grid.cell[of_class]]
         counts = np.bincount(point_label, minlength=n_labels + 1)
-        areas = np.bincount(labels.ravel(), minlength=n_labels + 1)
+        areas = np.bincount(labels.ravel(), weights=coverage.ravel(), minlength=n_labels + 1)
         slices = ndimage.find_objects(labels)
         class_records = {}
         for k in tqdm(range(1, n_labels + 1), desc=f"measure {debris.name}", disable=None if progress else True,

@@ -186,8 +186,8 @@ def _ray_lying_cylinder(o: np.ndarray, d: np.ndarray, length: float, radius: flo
     for cap in (-length / 2, length / 2):
         with np.errstate(divide="ignore", invalid="ignore"):
             t_cap = (cap - o[:, 0]) / d[:, 0]
-        pv = ov + t_cap * dv
-        pw = ow + t_cap * dw
+            pv = ov + t_cap * dv
+            pw = ow + t_cap * dw
         ok = np.isfinite(t_cap) & (t_cap > 0) & (pv * pv + pw * pw <= radius * radius)
         best = np.minimum(best, np.where(ok, t_cap, np.inf))
     return best

@@ -1,0 +1,136 @@
+import math
+
+import numpy as np
+import pytest
+from sites import FT, standard_site, tolerance, truth_of
+
+from debris_twin.measure import MeasureParams, measure_cloud
+from debris_twin.plyio import PointCloud
+from debris_twin.synthetic import GroundPlane, SiteObject, SyntheticSite, sample_site
+from debris_twin.tables import load_classes
+
+CLASSES = load_classes()
+
+
+@pytest.mark.parametrize("slope_deg", [0.0, 10.0])
+def test_every_object_found_and_measured_within_tolerance(slope_deg):
+    site, cloud = standard_site(slope_deg)
+    result = measure_cloud(cloud, CLASSES)
+    assert len(result.objects) == len(site.objects)
+    matched = set()
+    for obj in result.objects:
+        truth = truth_of(site, cloud, result.instance, obj.id)
+        matched.add(id(truth))
+        assert obj.class_id == truth.class_id
+        error = obj.volume_m3 / truth.envelope_volume - 1
+        assert abs(error) <= tolerance(truth), f"{obj.class_name}: {error:+.2%}"
+        # The stated uncertainty is honest: the error stays within three of it.
+        assert abs(obj.volume_m3 - truth.envelope_volume) <= 3 * obj.volume_err_m3
+        assert obj.mass_kg == pytest.approx(obj.volume_m3 * CLASSES[obj.class_id].bulk_density_kg_m3, rel=1e-12)
+        assert obj.base == "local"
+    assert len(matched) == len(site.objects)
+    assert [o.id for o in result.objects] == list(range(1, len(site.objects) + 1))
+    volumes = [o.volume_m3 for o in result.objects]
+    assert volumes == sorted(volumes, reverse=True)
+
+
+def test_points_carry_their_object():
+    site, cloud = standard_site(0.0)
+    result = measure_cloud(cloud, CLASSES)
+    true_instance = cloud.points["true_instance"]
+    for obj in result.objects:
+        truth = truth_of(site, cloud, result.instance, obj.id)
+        of_truth = true_instance == site.objects.index(truth)
+        # Nearly every point of the true object is in the measured object, and nothing else is.
+        assert np.mean(result.instance[of_truth] == obj.id) > 0.99
+        assert np.all(true_instance[result.instance == obj.id] == site.objects.index(truth))
+        assert obj.n_points == int(np.count_nonzero(result.instance == obj.id))
+        np.testing.assert_allclose(result.volume[result.instance == obj.id], obj.volume_m3, rtol=1e-6)
+    assert np.all(result.instance[cloud.points["class"] == 0] == -1)
+    assert np.all(result.volume[result.instance == -1] == 0)
+
+
+def test_ground_plane_recovers_a_ten_degree_slope():
+    _, cloud = standard_site(10.0, azimuth_deg=30.0)
+    result = measure_cloud(cloud, CLASSES, MeasureParams(ground="global"))
+    assert abs(result.ground_plane.slope_deg - 10.0) < 0.5
+    normal = result.ground_plane.normal
+    downhill_azimuth = math.degrees(math.atan2(-normal[1], -normal[0]))
+    assert abs(downhill_azimuth - 30.0) < 2.0
+
+
+def test_global_and_local_agree_on_a_plane():
+    _, cloud = standard_site(10.0)
+    local = measure_cloud(cloud, CLASSES, MeasureParams(ground="local"))
+    global_ = measure_cloud(cloud, CLASSES, MeasureParams(ground="global"))
+    for a, b in zip(local.objects, global_.objects, strict=True):
+        assert a.volume_m3 == pytest.approx(b.volume_m3, rel=0.02)
+
+
+def test_local_base_measures_an_uneven_site_that_one_plane_cannot():
+    # A valley: 3 degrees down to x = 0 from both sides; objects sit away from the fold.
+    objects = [
+        SiteObject("box", 4, -3.0, 2.0, 8 * FT, 4 * FT, 30 * 0.018, yaw_deg=20),
+        SiteObject("box", 4, 3.5, 2.0, 8 * FT, 4 * FT, 30 * 0.018, yaw_deg=70),
+        SiteObject("box", 4, -3.0, -2.5, 8 * FT, 4 * FT, 10 * 0.018, yaw_deg=-30),
+        SiteObject("pipe", 5, 3.5, -2.5, 3.0, 0.1143, 0.1143, yaw_deg=35),
+    ]
+    site = SyntheticSite((-6.5, 6.5, -5.0, 5.0), [GroundPlane(3.0, 0.0), GroundPlane(3.0, 180.0)], objects)
+    cloud = sample_site(site, spacing=0.02, noise=0.01, seed=5)
+    local = measure_cloud(cloud, CLASSES, MeasureParams(ground="local"))
+    global_ = measure_cloud(cloud, CLASSES, MeasureParams(ground="global"))
+    local_errors, global_errors = [], []
+    for result, errors in ((local, local_errors), (global_, global_errors)):
+        assert len(result.objects) == 4
+        for obj in result.objects:
+            truth = truth_of(site, cloud, result.instance, obj.id)
+            errors.append(abs(obj.volume_m3 / truth.envelope_volume - 1))
+    for obj, error in zip(local.objects, local_errors, strict=True):
+        assert error <= tolerance(truth_of(site, cloud, local.instance, obj.id)), f"{obj.class_name}: {error:.2%}"
+    # One plane is 10-30 cm off the ground under the objects across the fold.
+    assert max(global_errors) > 0.3
+    assert max(global_errors) > 10 * max(local_errors)
+
+
+def test_clutter_beside_debris_is_not_ground():
+    # A 20 ft container (background) 30 cm from a stack: its roof must not become the stack's base.
+    stack = SiteObject("box", 4, 0.0, 0.0, 8 * FT, 4 * FT, 25 * 0.018, yaw_deg=0)
+    container = SiteObject("box", 0, 0.0, 4 * FT / 2 + 0.3 + 2.44 / 2, 6.06, 2.44, 2.59, yaw_deg=0)
+    site = SyntheticSite((-5.0, 5.0, -4.0, 5.0), [GroundPlane(5.0, 60.0)], [stack])
+    cloud = sample_site(site, spacing=0.02, noise=0.01, seed=2, clutter=[container])
+    result = measure_cloud(cloud, CLASSES)
+    assert len(result.objects) == 1
+    assert result.objects[0].volume_m3 == pytest.approx(stack.envelope_volume, rel=0.03)
+    assert abs(result.ground_plane.slope_deg - 5.0) < 0.5
+
+
+def test_occlusion_gap_inside_a_footprint_is_filled_not_zero():
+    _, cloud = standard_site(0.0)
+    site, _ = standard_site(0.0)
+    stack = site.objects[2]  # 40 sheets
+    xyz = cloud.xyz
+    hole = (np.hypot(xyz[:, 0] - stack.x, xyz[:, 1] - stack.y) < 0.3) & (cloud.points["class"] == 4)
+    holed = PointCloud(cloud.points[~hole], cloud.geo)
+    result = measure_cloud(holed, CLASSES)
+    obj = next(o for o in result.objects if o.class_name == "plywood" and o.height_m > 0.5)
+    assert obj.filled_share > 0.05
+    assert obj.volume_m3 == pytest.approx(stack.envelope_volume, rel=0.03)
+
+
+def test_small_fragments_are_dropped():
+    _, cloud = standard_site(0.0)
+    points = cloud.points.copy()
+    stray = np.flatnonzero(points["class"] == 0)[:: len(points) // 7][:6]
+    points["class"][stray] = 3  # six lone points mislabelled as PVC pipe across the site
+    result = measure_cloud(PointCloud(points, cloud.geo), CLASSES)
+    assert len(result.objects) == 6
+    assert np.all(result.instance[stray] == -1)
+
+
+def test_grid_size_changes_little():
+    site, cloud = standard_site(0.0)
+    coarse = measure_cloud(cloud, CLASSES, MeasureParams(grid_size=0.10))
+    for obj in coarse.objects:
+        truth = truth_of(site, cloud, coarse.instance, obj.id)
+        if truth.envelope_volume >= 0.5:
+            assert obj.volume_m3 == pytest.approx(truth.envelope_volume, rel=0.05)
