@@ -2,12 +2,12 @@ import math
 
 import numpy as np
 import pytest
-from sites import FT, standard_site, tolerance, truth_of
 
 from debris_twin.measure import MeasureParams, measure_cloud
 from debris_twin.plyio import PointCloud
 from debris_twin.synthetic import GroundPlane, SiteObject, SyntheticSite, sample_site
 from debris_twin.tables import load_classes
+from sites import FT, standard_site, tolerance, truth_of
 
 CLASSES = load_classes()
 
