@@ -64,11 +64,14 @@ def run(args: argparse.Namespace) -> int:
         debris = by_name.get(row["class"])
         if debris is None or not debris.is_debris:
             raise InputError(f"{outdir / 'debris.csv'}: object {row['id']}: class {row['class']!r} not in the table")
-        length = float(extras.get(row["id"], {}).get("length_m", 0.0))
-        missile = missile_of(debris, row["volume_m3"], row["mass_kg"], length)
+        extra = extras.get(row["id"], {})
+        length = float(extra.get("length_m", 0.0))
+        volume = float(extra.get("volume_m3", row["volume_m3"]))
+        mass = float(extra.get("mass_kg", row["mass_kg"]))
+        missile = missile_of(debris, volume, mass, length)
         out = {c: row[c] for c in MEASURE_COLUMNS}
         for case in cases:
-            ke = kinetic_energy(args.model, debris, row["mass_kg"], missile, case.speed_mps, args.flight_distance)
+            ke = kinetic_energy(args.model, debris, mass, missile, case.speed_mps, args.flight_distance)
             out[f"{case.key}_J"] = ke
             ke_lut[case.key][row["id"]] = ke
         out["flies_from_cat"] = flies_from_category(missile.u_flight_mps, categories)

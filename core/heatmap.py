@@ -36,8 +36,12 @@ def raster_max(
     ny = max(1, int(math.ceil((ymax - ymin) / cell)))
     ix = np.clip(((xy[:, 0] - xmin) / cell).astype(np.int64), 0, nx - 1)
     iy = np.clip(((ymax - xy[:, 1]) / cell).astype(np.int64), 0, ny - 1)
-    out = np.full(ny * nx, -np.inf)
-    np.maximum.at(out, iy * nx + ix, values)
+    cells = iy * nx + ix
+    order = np.lexsort((values, cells))  # np.maximum.at is slow; the last of each sorted run is the max
+    sorted_cells = cells[order]
+    last = np.r_[sorted_cells[1:] != sorted_cells[:-1], True]
+    out = np.full(ny * nx, np.nan)
+    out[sorted_cells[last]] = values[order][last]
     out[np.isneginf(out)] = np.nan
     return out.reshape(ny, nx)
 

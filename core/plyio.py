@@ -188,11 +188,13 @@ def read_ply(path: str | os.PathLike[str]) -> PointCloud:
         raise InputError(f"{path}: no such file")
     _check_header(path)
     try:
+        # plyfile reads binary data row by row in Python unless it may memory-map; the header
+        # check above has made mapping safe, and the copy detaches the data from the file.
         with open(path, "rb") as handle:
-            ply = PlyData.read(handle, mmap=False)
-        if "vertex" not in ply:
-            raise InputError(f"{path}: PLY has no 'vertex' element")
-        points = np.ascontiguousarray(ply["vertex"].data)
+            ply = PlyData.read(handle, mmap="c")
+            if "vertex" not in ply:
+                raise InputError(f"{path}: PLY has no 'vertex' element")
+            points = np.array(ply["vertex"].data)
     except InputError:
         raise
     except Exception as exc:  # plyfile raises several types for malformed bodies
