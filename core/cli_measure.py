@@ -6,6 +6,7 @@ import argparse
 import sys
 from dataclasses import asdict
 from pathlib import Path
+from typing import TextIO
 
 import numpy as np
 
@@ -60,7 +61,8 @@ def table_rows(result: MeasureResult) -> list[dict]:
     ]
 
 
-def print_table(result: MeasureResult, stream=sys.stdout) -> None:  # noqa: ANN001
+def print_table(result: MeasureResult, stream: TextIO | None = None) -> None:
+    stream = stream or sys.stdout
     print(f"{'id':>3} {'class':<16} {'volume m3':>10} {'+-':>7} {'mass kg':>9} {'footprint m2':>12} "
           f"{'height m':>8}  x, y (m)", file=stream)  # fmt: skip
     for o in result.objects:
