@@ -149,6 +149,31 @@ def test_patch_size_follows_point_density(site):
     assert fixed.patch_px[site.views[0].name] == 5
 
 
+@pytest.mark.parametrize("camera", [PINHOLE, OPENCV], ids=["pinhole", "opencv"])
+def test_frustum_culling_of_point_columns_drops_no_point_in_view(site, camera, monkeypatch):
+    from debris_twin import project
+
+    monkeypatch.setattr(project, "TILE_POINTS", 200)  # a fine grid: many columns at the image edges
+    cloud = project._TiledCloud(site.xyz)
+    culled_some = False
+    for view in sc.survey(camera):
+        view_idx, _, _, _ = cloud.project(view)
+        selected = cloud.select(view)
+        culled_some |= selected is not None and len(selected) < len(site.xyz)
+        uv, z = view.project(site.xyz[cloud.order])
+        inside = (z > 1e-3) & (uv[:, 0] >= 0) & (uv[:, 0] < 320) & (uv[:, 1] >= 0) & (uv[:, 1] < 240)
+        assert np.array_equal(np.sort(view_idx), np.flatnonzero(inside))
+    assert culled_some
+
+
+def test_non_finite_points_are_left_unlabelled(site):
+    xyz = site.xyz[:3000].copy()
+    xyz[::100] = np.nan
+    result = project_labels(xyz, site.views, site.labels)
+    assert (result.n_views[::100] == 0).all() and (result.labels[::100] == 0).all()
+    assert (result.n_views[1::100] > 0).all()
+
+
 def test_dense_depth_maps_from_npy_and_colmap_bin_agree(site, tmp_path):
     npy, colmap = tmp_path / "npy", tmp_path / "colmap"
     npy.mkdir()
