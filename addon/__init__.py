@@ -1,15 +1,17 @@
-"""Blender glue of debris-twin. Format and science code lives in ../core, reached by relative import."""
+"""Blender glue of debris-twin. Format and science code lives in ../core, reached by relative import.
 
-import bpy
-
-_classes: list[type] = []
+Modules without bpy (scales, cloudprep, framing, colmap) hold the numbers and file formats; the
+others turn them into Blender data, in the manner of Blender's glTF add-on.
+"""
 
 
 def register() -> None:
-    for cls in _classes:
-        bpy.utils.register_class(cls)
+    from . import ui
+
+    ui.register()
 
 
 def unregister() -> None:
-    for cls in reversed(_classes):
-        bpy.utils.unregister_class(cls)
+    from . import ui
+
+    ui.unregister()
