@@ -1,0 +1,159 @@
+"""Render debris-twin heatmaps without a screen: stills, category/class/orbit animations, MP4.
+
+    python scripts/render_heatmaps.py RISK.ply -o OUTDIR [options]          (bpy as a module)
+    blender -b -P scripts/render_heatmaps.py -- RISK.ply -o OUTDIR [options]
+
+Without --animation it renders stills: the kinetic-energy heatmap of --category N (or of every
+category, plus the class view, when neither --category nor --class is given), top-down and oblique.
+Files: OUTDIR/<view>_<colouring>[_catN][_<class>].png, <animation>_<view>/*.png + .mp4, and
+renders.json with the options and the time of every render. Bad input gives one line on stderr
+naming the file and a non-zero exit code.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent  # the extension's root (manifest + __init__.py)
+PACKAGE = "debris_twin_extension"  # import name for the extension when loaded from ROOT
+PROG = "render_heatmaps"
+
+
+def load_extension() -> object:
+    """Import the extension package from ROOT, so its relative imports (..core) resolve."""
+    if PACKAGE not in sys.modules:
+        spec = importlib.util.spec_from_file_location(
+            PACKAGE, ROOT / "__init__.py", submodule_search_locations=[str(ROOT)]
+        )
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[PACKAGE] = module
+        spec.loader.exec_module(module)
+    return sys.modules[PACKAGE]
+
+
+def _resolution(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT such as 1280x720, got {text!r}") from None
+    return w, h
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
+    p.add_argument("ply", type=Path, help="risk.ply (or measured/labelled PLY with --color)")
+    p.add_argument("-o", "--outdir", type=Path, required=True, help="folder for PNG, MP4 and renders.json")
+    p.add_argument("--category", type=int, help="hurricane category 1..5 for kinetic-energy colours")
+    p.add_argument("--class", dest="highlight", metavar="NAME", help="show this class in colour, grey the rest")
+    p.add_argument("--animation", choices=("categories", "classes", "orbit"))
+    p.add_argument("--color", choices=("class", "ke", "volume", "confidence"), help="colouring (default: see above)")
+    p.add_argument("--view", choices=("top", "oblique", "both"),
+                   help="camera (default: both for stills, oblique for animations)")  # fmt: skip
+    p.add_argument("--engine", choices=("cycles", "eevee"), default="cycles")
+    p.add_argument("--device", choices=("cpu", "gpu"), default="cpu", help="Cycles device (default cpu)")
+    p.add_argument("--resolution", type=_resolution, default=(1280, 720), metavar="WxH")
+    p.add_argument("--samples", type=int, default=16, help="samples per pixel (default 16)")
+    p.add_argument("--fps", type=int, default=24)
+    p.add_argument("--hold", type=float, default=1.5, help="seconds per category or class in the video")
+    p.add_argument("--frames", type=int, default=72, help="frames of the orbit (default 72)")
+    p.add_argument("--no-video", dest="video", action="store_false", help="PNG frames only")
+    p.add_argument("--shape", choices=("disc", "sphere"), default="disc", help="how points are drawn")
+    p.add_argument("--radius", type=float, default=0.0, help="point radius in m (default: from spacing)")
+    p.add_argument("--classes", dest="classes_path", help="class table TOML (default built-in)")
+    p.add_argument("--categories", dest="categories_path", help="Saffir-Simpson table TOML (default built-in)")
+    p.add_argument("--save-blend", action="store_true", help="also save OUTDIR/scene.blend")
+    return p
+
+
+def script_args(argv: Sequence[str]) -> list[str]:
+    """Blender passes its own arguments first; the script's come after '--'."""
+    argv = list(argv)
+    return argv[argv.index("--") + 1 :] if "--" in argv else argv[1:]
+
+
+def _use_gpu(errors: object) -> None:
+    import bpy
+
+    prefs = bpy.context.preferences.addons["cycles"].preferences
+    for kind in ("OPTIX", "CUDA", "HIP", "ONEAPI", "METAL"):
+        try:
+            prefs.compute_device_type = kind
+        except TypeError:
+            continue
+        prefs.get_devices()
+        devices = [d for d in prefs.devices if d.type == kind]
+        if devices:
+            for d in devices:
+                d.use = True
+            return
+    raise errors.DebrisTwinError("--device gpu: Cycles finds no GPU here")
+
+
+def run(args: argparse.Namespace) -> int:
+    import bpy
+
+    load_extension()
+    errors = importlib.import_module(f"{PACKAGE}.core.errors")
+    cloudmod = importlib.import_module(f"{PACKAGE}.addon.cloud")
+    pipeline = importlib.import_module(f"{PACKAGE}.addon.pipeline")
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    sc = bpy.context.scene
+    if args.device == "gpu":
+        _use_gpu(errors)
+    obj, warnings = cloudmod.import_cloud(
+        args.ply, shape=args.shape.upper(), radius=args.radius,
+        classes_path=args.classes_path, categories_path=args.categories_path,
+    )  # fmt: skip
+    for warning in warnings:
+        print(f"{PROG}: warning: {args.ply}: {warning}", file=sys.stderr)
+    animation = args.animation.upper() if args.animation else None
+    view = args.view or ("oblique" if animation else "both")
+    job = pipeline.RenderJob(
+        outdir=args.outdir,
+        views=("TOP", "OBLIQUE") if view == "both" else (view.upper(),),
+        animation=animation,
+        color=args.color.upper() if args.color else None,
+        category=args.category,
+        highlight=args.highlight,
+        engine=args.engine,
+        resolution=args.resolution,
+        samples=args.samples,
+        fps=args.fps,
+        hold=args.hold,
+        frames=args.frames,
+        video=args.video,
+        device=args.device.upper(),
+    )
+    manifest = pipeline.run(sc, obj, job)
+    if args.save_blend:
+        bpy.ops.wm.save_as_mainfile(filepath=str((args.outdir / "scene.blend").resolve()), check_existing=False)
+    print(f"{PROG}: wrote {len(job.outputs)} files, listed in {manifest}")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(script_args(sys.argv) if argv is None else list(argv))
+    try:
+        return run(args)
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # one line for the user; the error types live in the loaded package
+        errors = sys.modules.get(f"{PACKAGE}.core.errors")
+        if errors is not None and isinstance(exc, errors.DebrisTwinError):
+            print(f"{PROG}: error: {exc}", file=sys.stderr)
+            return exc.exit_code
+        if isinstance(exc, OSError | RuntimeError):
+            print(f"{PROG}: error: {exc}", file=sys.stderr)
+            return 1
+        raise
+
+
+if __name__ == "__main__":
+    sys.exit(main())
