@@ -37,6 +37,7 @@ Uncertainty per object (one standard deviation, independent terms added in quadr
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -303,6 +304,148 @@ def _plan_extent(q_xy: np.ndarray) -> tuple[float, float]:
     return float(extent[0]), float(extent[1])
 
 
+@dataclass
+class _PlanCover:
+    """Which class each location in plan belongs to, at cell centres and at outline sub-samples."""
+
+    centre_class: np.ndarray  # (ny, nx) class id at each cell centre, 0 ground, -1 nothing near
+    plan_points: np.ndarray  # indices of the debris points that speak for the plan (walls left out)
+    sampled: tuple[np.ndarray, np.ndarray]  # rows, cols of the sub-sampled cells
+    sample_class: np.ndarray  # (n sampled, SUBSAMPLES^2) class ids
+
+    def coverage(self, class_id: int) -> np.ndarray:
+        """Share of each cell's area on objects of this class."""
+        cover = (self.centre_class == class_id).astype(np.float64)
+        cover[self.sampled] = (self.sample_class == class_id).mean(axis=1)
+        return cover
+
+
+def _plan_cover(
+    q: np.ndarray, cls: np.ndarray, grid: _Grid, classes: ClassTable, params: MeasureParams, candidates: np.ndarray
+) -> _PlanCover:
+    from scipy import ndimage
+
+    gs = grid.size
+    centre_class = np.full(grid.shape, -1, dtype=np.int64)
+    rows, cols = np.nonzero(candidates)
+    # Side walls seen by oblique views stand on the outline in plan; left in, they would claim the
+    # cells just outside every object. Round sections (a pipe lying, envelope fill < 1) have no
+    # walls: their steep flanks are inside the outline, and dropping them would narrow every pipe.
+    walled = np.isin(cls, [c.id for c in classes.debris if c.envelope_fill >= 1.0])
+    plan_points = np.flatnonzero(cls != 0)
+    plan_points = plan_points[~(steep_points(q[plan_points]) & walled[plan_points])]
+    region = ndimage.binary_dilation(candidates, structure=np.ones((3, 3), bool), iterations=2).ravel()
+    ground_points = np.flatnonzero((cls == 0) & region[grid.cell])
+    max_gap = params.max_gap_m if params.max_gap_m is not None else gs
+    classify = _PlanClassifier(q[plan_points], cls[plan_points], walled[plan_points], q[ground_points], max_gap)
+    cx, cy = grid.centres(rows, cols)
+    centre_class[rows, cols] = classify(np.column_stack([cx, cy]))
+    # Outline cells count by the share of their area inside the object (3 x 3 samples), which takes
+    # the outline from a cell's resolution to a third of it. Sampled too: cells that hold an
+    # object's points but whose centre is off it, the usual case along a pipe two cells wide.
+    plan_occupied = np.zeros(grid.shape, dtype=bool)
+    plan_occupied.ravel()[grid.cell[plan_points]] = True
+    outline = candidates & (
+        (ndimage.maximum_filter(centre_class, size=3) != ndimage.minimum_filter(centre_class, size=3))
+        | (plan_occupied & (centre_class <= 0))
+    )
+    o_rows, o_cols = np.nonzero(outline)
+    ox, oy = grid.centres(o_rows, o_cols)
+    offsets = (np.arange(SUBSAMPLES) - (SUBSAMPLES - 1) / 2) * gs / SUBSAMPLES
+    sx = (ox[:, None, None] + offsets[None, None, :]).repeat(SUBSAMPLES, axis=1)
+    sy = (oy[:, None, None] + offsets[None, :, None]).repeat(SUBSAMPLES, axis=2)
+    sample_class = classify(np.column_stack([sx.ravel(), sy.ravel()])).reshape(len(o_rows), -1)
+    return _PlanCover(centre_class, plan_points, (o_rows, o_cols), sample_class)
+
+
+@dataclass
+class _Site:
+    """What every object's measurement needs from the whole site, in the registered frame."""
+
+    grid: _Grid
+    params: MeasureParams
+    plane: Plane
+    ground_height: np.ndarray  # (ny, nx) ground surface height, NaN where no ground point
+    debris_halo: np.ndarray  # (ny, nx) near any debris: never ground for a ring
+    to_site: Callable[[np.ndarray], np.ndarray]  # registered frame -> input coordinates
+
+
+def _local_base(site: _Site, win: tuple[slice, slice], footprint: np.ndarray, fx: np.ndarray, fy: np.ndarray,
+                name: str, warnings: list[str]) -> tuple[np.ndarray, float, str]:  # fmt: skip
+    """Base height under each footprint cell, its standard error, and which base was used."""
+    from scipy import ndimage
+
+    params, gs = site.params, site.grid.size
+    distance = ndimage.distance_transform_edt(~footprint) * gs
+    ground_w = site.ground_height[win]
+    usable = np.isfinite(ground_w) & ~site.debris_halo[win]
+    width = params.ring_width_m
+    for _ in range(3):  # widen the ring up to 4x where the ground around is mostly hidden
+        ring = usable & (distance > params.ring_gap_m) & (distance <= params.ring_gap_m + width)
+        if ring.sum() >= params.min_ring_cells:
+            break
+        width *= 2
+    n_ring = int(ring.sum())
+    if params.ground == "local" and n_ring >= params.min_ring_cells:
+        rr, rc = np.nonzero(ring)
+        rx, ry = site.grid.centres(rr + win[0].start, rc + win[1].start)
+        coef, keep, ring_rms = fit_height_plane_robust(rx, ry, ground_w[ring])
+        return coef[0] * fx + coef[1] * fy + coef[2], ring_rms / math.sqrt(max(int(keep.sum()), 1)), "local"
+    kind = params.ground
+    if kind == "local":
+        kind = "global-fallback"
+        where = site.to_site(np.array([[fx.mean(), fy.mean(), 0.0]]))[0]
+        warnings.append(f"{name} object near ({where[0]:.1f}, {where[1]:.1f}): too little ground around it "
+                        "for a local base; used the global plane")  # fmt: skip
+    ring_heights = ground_w[ring] if n_ring else np.array([site.plane.rms])
+    return np.zeros(len(fx)), float(np.sqrt(np.mean(ring_heights**2))), kind
+
+
+def _measure_component(
+    site: _Site,
+    win: tuple[slice, slice],
+    footprint: np.ndarray,
+    cover: np.ndarray,
+    top: np.ndarray,
+    top_var: np.ndarray,
+    name: str,
+    warnings: list[str],
+) -> dict | None:
+    """Volume and its uncertainty of one object from its footprint in a window of the grid."""
+    from scipy import ndimage
+
+    gs = site.grid.size
+    measured = footprint & np.isfinite(top)
+    if not measured.any():
+        return None
+    filled = footprint & ~measured
+    top_filled = top
+    if filled.any():
+        nearest = ndimage.distance_transform_edt(~measured, return_distances=False, return_indices=True)
+        top_filled = top[nearest[0], nearest[1]]
+    fr, fc = np.nonzero(footprint)
+    fx, fy = site.grid.centres(fr + win[0].start, fc + win[1].start)
+    base, s_base, base_kind = _local_base(site, win, footprint, fx, fy, name, warnings)
+    heights = np.maximum(top_filled[footprint] - base, 0.0)
+    weights = cover[footprint]
+    weighted = weights * heights
+    volume = gs * gs * float(weighted.sum())
+    area = gs * gs * float(weights.sum())
+    h_mean = float(weighted.sum() / max(weights.sum(), 1e-12))
+    filled_flat = filled[footprint]
+    s_edge = gs / SUBSAMPLES / math.sqrt(12.0) * _perimeter_cells(footprint) * gs * h_mean
+    s_top = gs * gs * math.sqrt(float(top_var[measured].sum()))
+    s_fill = 0.5 * gs * gs * float(weighted[filled_flat].sum())
+    return {
+        "volume": volume,
+        "volume_err": math.sqrt(s_edge**2 + (area * s_base) ** 2 + s_top**2 + s_fill**2),
+        "area": area,
+        "height": float(heights.max()),
+        "base": base_kind,
+        "filled_share": float(weights[filled_flat].sum() / max(weights.sum(), 1e-12)),
+    }
+
+
 def measure_cloud(
     cloud: PointCloud,
     classes: ClassTable,
@@ -326,63 +469,27 @@ def measure_cloud(
     rot = plane.rotation_to_horizontal()
     q = (local - plane.point) @ rot.T
     grid = _Grid(q, gs)
-    warnings: list[str] = []
+    square = np.ones((3, 3), bool)
 
     is_ground = cls == 0
     g_cells, g_height, _, _ = _group_stats(grid.cell[is_ground], q[is_ground, 2], params.top_band_m, False)
-    ground_height = grid.raster(g_cells, g_height)
-
-    debris_mask = ~is_ground
     occupied_debris = np.zeros(grid.shape, dtype=bool)
-    occupied_debris.ravel()[np.unique(grid.cell[debris_mask])] = True
-    candidates = ndimage.binary_dilation(occupied_debris, structure=np.ones((3, 3), bool))
-    rows, cols = np.nonzero(candidates)
-    nearest_class = np.full(grid.shape, -1, dtype=np.int64)
-    if len(rows):
-        # Side walls seen by oblique views stand on the outline in plan; left in, they would
-        # claim the cells just outside every object.
-        # Round sections (a pipe lying, envelope fill < 1) have no walls: their steep flanks are
-        # inside the outline, and dropping them would narrow every pipe.
-        walled = np.isin(cls, [c.id for c in classes.debris if c.envelope_fill >= 1.0])
-        debris_index = np.flatnonzero(debris_mask)
-        keep = ~(steep_points(q[debris_index]) & walled[debris_index])
-        debris_index = debris_index[keep]
-        region = ndimage.binary_dilation(candidates, structure=np.ones((3, 3), bool), iterations=2).ravel()
-        ground_index = np.flatnonzero(is_ground & region[grid.cell])
-        max_gap = params.max_gap_m if params.max_gap_m is not None else gs
-        classify = _PlanClassifier(
-            q[debris_index], cls[debris_index], walled[debris_index], q[ground_index], max_gap
-        )
-        cx, cy = grid.centres(rows, cols)
-        nearest_class[rows, cols] = classify(np.column_stack([cx, cy]))
-        # Outline cells count by the share of their area inside the object (3 x 3 samples),
-        # which takes the outline from a cell's resolution to a third of it.
-        # Sampled too: cells that hold points of an object but whose centre is not on it, the
-        # usual case along a pipe only two cells wide.
-        plan_occupied = np.zeros(grid.shape, dtype=bool)
-        plan_occupied.ravel()[grid.cell[debris_index]] = True
-        outline = candidates & (
-            (ndimage.maximum_filter(nearest_class, size=3) != ndimage.minimum_filter(nearest_class, size=3))
-            | (plan_occupied & (nearest_class <= 0))
-        )
-        o_rows, o_cols = np.nonzero(outline)
-        ox, oy = grid.centres(o_rows, o_cols)
-        offsets = (np.arange(SUBSAMPLES) - (SUBSAMPLES - 1) / 2) * gs / SUBSAMPLES
-        sx = (ox[:, None, None] + offsets[None, None, :]).repeat(SUBSAMPLES, axis=1)
-        sy = (oy[:, None, None] + offsets[None, :, None]).repeat(SUBSAMPLES, axis=2)
-        sub_class = classify(np.column_stack([sx.ravel(), sy.ravel()])).reshape(len(o_rows), -1)
-    else:
-        debris_index = np.zeros(0, dtype=np.int64)
-        o_rows = o_cols = np.zeros(0, dtype=np.int64)
-        sub_class = np.zeros((0, SUBSAMPLES * SUBSAMPLES), dtype=np.int64)
-    # Ring cells must be ground, not the edge of some other debris.
-    debris_halo = ndimage.binary_dilation(occupied_debris, structure=np.ones((3, 3), bool), iterations=2)
+    occupied_debris.ravel()[np.unique(grid.cell[~is_ground])] = True
+    site = _Site(
+        grid=grid,
+        params=params,
+        plane=plane,
+        ground_height=grid.raster(g_cells, g_height),
+        debris_halo=ndimage.binary_dilation(occupied_debris, structure=square, iterations=2),
+        to_site=lambda p: p @ rot + plane.point + shift,
+    )
+    plan = _plan_cover(q, cls, grid, classes, params, ndimage.binary_dilation(occupied_debris, structure=square))
 
-    records = []  # (class id, window slices, footprint, volume stuff...)
-    point_object = np.full(len(cloud), -1, dtype=np.int64)  # index into records
-    min_cells = max(1, int(math.ceil(params.min_object_area_m2 / (gs * gs) - 1e-9)))
+    warnings: list[str] = []
+    records: list[dict] = []
+    point_record = np.full(len(cloud), -1, dtype=np.int64)  # index into records
+    min_cells = params.min_object_area_m2 / (gs * gs) - 1e-9
     pad = int(math.ceil((params.ring_gap_m + 4 * params.ring_width_m) / gs)) + 2
-
     for debris in classes.debris:
         of_class = cls == debris.id
         if not of_class.any():
@@ -390,124 +497,67 @@ def measure_cloud(
         t_cells, t_top, t_std, t_count = _group_stats(grid.cell[of_class], q[of_class, 2], params.top_band_m, True)
         top = grid.raster(t_cells, t_top)
         top_var = grid.raster(t_cells, t_std**2 / t_count, 0.0)
-        centre_is_class = nearest_class == debris.id
         occupied = np.zeros(grid.shape, dtype=bool)
-        occupied.ravel()[grid.cell[debris_index[cls[debris_index] == debris.id]]] = True
-        # Objects are connected through any cell that holds their points, and closing bridges the
-        # one-cell gaps of a sparse cloud; area comes from the coverage, not from this mask.
-        closed = ndimage.binary_closing(centre_is_class | occupied, structure=np.ones((3, 3), bool))
+        occupied.ravel()[grid.cell[plan.plan_points[cls[plan.plan_points] == debris.id]]] = True
+        # Objects connect through any cell that holds their points, and closing bridges the one-cell
+        # gaps of a sparse cloud; their area comes from the coverage, not from this mask.
+        closed = ndimage.binary_closing((plan.centre_class == debris.id) | occupied, structure=square)
         mask = ndimage.binary_fill_holes(closed)
-        labels, n_labels = ndimage.label(mask, structure=np.ones((3, 3), bool))
+        labels, n_labels = ndimage.label(mask, structure=square)
         if n_labels == 0:
             continue
-        coverage = centre_is_class.astype(np.float64)
-        coverage[o_rows, o_cols] = (sub_class == debris.id).mean(axis=1)
-        coverage[mask & ~closed] = 1.0  # enclosed holes: unseen, but inside the object
+        cover = plan.coverage(debris.id)
+        cover[mask & ~closed] = 1.0  # enclosed holes: unseen, but inside the object
         # Cells just outside a component that still hold part of the object join it, as do the
         # points of this class in them.
         spread = ndimage.grey_dilation(labels, size=(3, 3))
-        labels_ext = np.where(labels > 0, labels, np.where(coverage > 0, spread, 0))
-        lab_any = np.where(labels > 0, labels, spread).ravel()
-        point_label = lab_any[grid.cell[of_class]]
+        labels_ext = np.where(labels > 0, labels, np.where(cover > 0, spread, 0))
+        point_label = np.where(labels > 0, labels, spread).ravel()[grid.cell[of_class]]
         counts = np.bincount(point_label, minlength=n_labels + 1)
-        areas = np.bincount(labels.ravel(), weights=coverage.ravel(), minlength=n_labels + 1)
+        areas = np.bincount(labels.ravel(), weights=cover.ravel(), minlength=n_labels + 1)
+        remap = np.full(n_labels + 1, -1, dtype=np.int64)
         slices = ndimage.find_objects(labels)
-        class_records = {}
         for k in tqdm(range(1, n_labels + 1), desc=f"measure {debris.name}", disable=None if progress else True,
                       leave=False):  # fmt: skip
             if areas[k] < min_cells or counts[k] < params.min_object_points:
                 continue
             sl = slices[k - 1]
-            r0 = max(sl[0].start - pad, 0)
-            r1 = min(sl[0].stop + pad, grid.ny)
-            c0 = max(sl[1].start - pad, 0)
-            c1 = min(sl[1].stop + pad, grid.nx)
-            win = (slice(r0, r1), slice(c0, c1))
-            footprint = labels_ext[win] == k
-            weight_w = coverage[win]
-            top_w = top[win]
-            measured = footprint & np.isfinite(top_w)
-            if not measured.any():
-                continue
-            filled = footprint & ~measured
-            top_f = top_w
-            if filled.any():
-                idx = ndimage.distance_transform_edt(~measured, return_distances=False, return_indices=True)
-                top_f = top_w[idx[0], idx[1]]
-            fr, fc = np.nonzero(footprint)
-            fx, fy = grid.centres(fr + r0, fc + c0)
+            win = (slice(max(sl[0].start - pad, 0), min(sl[0].stop + pad, grid.ny)),
+                   slice(max(sl[1].start - pad, 0), min(sl[1].stop + pad, grid.nx)))  # fmt: skip
+            record = _measure_component(site, win, labels_ext[win] == k, cover[win], top[win], top_var[win],
+                                        debris.name, warnings)  # fmt: skip
+            if record is not None:
+                record["class"] = debris
+                remap[k] = len(records)
+                records.append(record)
+        point_record[of_class] = remap[point_label]
+    return _result(records, point_record, xyz, q, plane, params, warnings)
 
-            base_kind = params.ground
-            distance = ndimage.distance_transform_edt(~footprint) * gs
-            ground_w = ground_height[win]
-            usable = np.isfinite(ground_w) & ~debris_halo[win]
-            width = params.ring_width_m
-            for _ in range(3):
-                ring = usable & (distance > params.ring_gap_m) & (distance <= params.ring_gap_m + width)
-                if ring.sum() >= params.min_ring_cells:
-                    break
-                width *= 2
-            n_ring = int(ring.sum())
-            if base_kind == "local" and n_ring >= params.min_ring_cells:
-                rr, rc = np.nonzero(ring)
-                rx, ry = grid.centres(rr + r0, rc + c0)
-                coef, keep, ring_rms = fit_height_plane_robust(rx, ry, ground_w[ring])
-                base = coef[0] * fx + coef[1] * fy + coef[2]
-                s_base = ring_rms / math.sqrt(max(int(keep.sum()), 1))
-            else:
-                if base_kind == "local":
-                    base_kind = "global-fallback"
-                    warnings.append(
-                        f"{debris.name} object near ({fx.mean():.1f}, {fy.mean():.1f}): too little ground "
-                        "around it for a local base; used the global plane"
-                    )
-                base = np.zeros(len(fx))
-                ring_vals = ground_w[ring] if n_ring else np.array([plane.rms])
-                s_base = float(np.sqrt(np.mean(ring_vals**2)))
-            heights = np.maximum(top_f[footprint] - base, 0.0)
-            weights = weight_w[footprint]
-            volume = gs * gs * float((weights * heights).sum())
-            area = gs * gs * float(weights.sum())
-            h_mean = float((weights * heights).sum() / max(weights.sum(), 1e-12))
-            perimeter = _perimeter_cells(footprint) * gs
-            filled_flat = filled[footprint]
-            s_edge = gs / SUBSAMPLES / math.sqrt(12.0) * perimeter * h_mean
-            s_top = gs * gs * math.sqrt(float(top_var[win][measured].sum()))
-            s_fill = 0.5 * gs * gs * float((weights * heights)[filled_flat].sum())
-            s_total = math.sqrt(s_edge**2 + (area * s_base) ** 2 + s_top**2 + s_fill**2)
-            class_records[k] = len(records)
-            records.append(
-                {
-                    "class": debris,
-                    "volume": volume,
-                    "volume_err": s_total,
-                    "area": area,
-                    "height": float(heights.max()),
-                    "base": base_kind,
-                    "filled_share": float(weights[filled_flat].sum() / max(weights.sum(), 1e-12)),
-                }
-            )
-        if class_records:
-            remap = np.full(n_labels + 1, -1, dtype=np.int64)
-            for k, rec_index in class_records.items():
-                remap[k] = rec_index
-            point_object[np.flatnonzero(of_class)] = remap[point_label]
 
+def _result(
+    records: list[dict],
+    point_record: np.ndarray,
+    xyz: np.ndarray,
+    q: np.ndarray,
+    plane: Plane,
+    params: MeasureParams,
+    warnings: list[str],
+) -> MeasureResult:
     # Ids rank objects by volume, largest first, so the table reads top-down.
     order = sorted(range(len(records)), key=lambda i: -records[i]["volume"])
     final_id = np.full(len(records) + 1, -1, dtype=np.int64)
     final_id[np.array(order, dtype=np.int64)] = np.arange(1, len(order) + 1)
-    instance = np.where(point_object >= 0, final_id[point_object], -1).astype(np.int32)
-    n_points = np.bincount(instance[instance > 0], minlength=len(records) + 1)
-    sums = np.stack([np.bincount(instance[instance > 0], weights=xyz[instance > 0, a], minlength=len(records) + 1)
+    instance = np.where(point_record >= 0, final_id[point_record], -1).astype(np.int32)
+    on_object = instance > 0
+    n_points = np.bincount(instance[on_object], minlength=len(records) + 1)
+    sums = np.stack([np.bincount(instance[on_object], weights=xyz[on_object, a], minlength=len(records) + 1)
                      for a in range(3)], axis=1)  # fmt: skip
-    objects = []
     by_instance = np.argsort(instance, kind="stable")
     bounds = np.searchsorted(instance[by_instance], np.arange(1, len(records) + 2))
+    objects = []
     for new_id, rec_index in enumerate(order, start=1):
         rec = records[rec_index]
-        members = by_instance[bounds[new_id - 1] : bounds[new_id]]
-        length, width = _plan_extent(q[members, :2])
+        length, width = _plan_extent(q[by_instance[bounds[new_id - 1] : bounds[new_id]], :2])
         centroid = sums[new_id] / max(n_points[new_id], 1)
         debris = rec["class"]
         objects.append(
@@ -533,5 +583,5 @@ def measure_cloud(
     volume_lut = np.zeros(len(records) + 1, dtype=np.float64)
     for obj in objects:
         volume_lut[obj.id] = obj.volume_m3
-    volume = np.where(instance > 0, volume_lut[np.maximum(instance, 0)], 0.0).astype(np.float32)
+    volume = np.where(on_object, volume_lut[np.maximum(instance, 0)], 0.0).astype(np.float32)
     return MeasureResult(objects, instance, volume, plane, params, warnings)
