@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint bench clean
+.PHONY: demo test lint bench addon clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -23,6 +23,13 @@ test: lint
 
 bench: $(STAMP)
 	$(BIN)/python scripts/bench_measure_risk.py
+
+# The Blender extension zip, built and validated with the CLI that ships inside the bpy wheel.
+BLENDER_EXT := $(VENV)/lib/python3.11/site-packages/bpy/5.0/scripts/addons_core/bl_pkg/cli/blender_ext.py
+addon: $(STAMP)
+	mkdir -p build
+	$(BIN)/python $(BLENDER_EXT) build --source-dir . --output-dir build
+	$(BIN)/python $(BLENDER_EXT) validate build/debris_twin-0.1.0.zip
 
 clean:
 	rm -rf $(VENV) out build *.egg-info
