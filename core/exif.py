@@ -1,0 +1,255 @@
+"""Drone-like photo metadata: local ENU metres to WGS84, GPS and focal-length EXIF, ODM's geo.txt.
+
+Positions are local east-north-up metres about a geographic origin (WGS84 lat, lon, ellipsoidal
+height taken as the altitude), converted exactly through ECEF, so a point 100 m east of the origin
+reads back 100 m east to well under a millimetre. EXIF is written with Pillow's Exif API (GPS and
+Exif IFDs) and inserted into an existing JPEG as an APP1 segment, so the pixels are never encoded
+twice. Focal length goes in three forms, as cameras write it: FocalLength in mm, the 35 mm
+equivalent (what COLMAP and ODM read first) and the focal-plane resolution (pixels per mm on the
+sensor), from which readers get the exact focal length in pixels.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from datetime import datetime
+from pathlib import Path
+
+import numpy as np
+
+from .atomic import atomic_write
+from .errors import InputError
+
+_A = 6378137.0  # WGS84 semi-major axis (m)
+_F = 1.0 / 298.257223563
+_E2 = _F * (2.0 - _F)
+_B = _A * (1.0 - _F)
+_EP2 = (_A * _A - _B * _B) / (_B * _B)
+
+GPS_IFD = 0x8825
+EXIF_IFD = 0x8769
+_TAG_MAKE, _TAG_MODEL, _TAG_SOFTWARE, _TAG_DATETIME = 0x010F, 0x0110, 0x0131, 0x0132
+_TAG_FOCAL, _TAG_FOCAL35 = 0x920A, 0xA405
+_TAG_FPX, _TAG_FPY, _TAG_FPUNIT = 0xA20E, 0xA20F, 0xA210
+_TAG_PIXX, _TAG_PIXY, _TAG_DATETIME_ORIGINAL = 0xA002, 0xA003, 0x9003
+_FPUNIT_MM = 4
+
+
+def _ecef(lat: np.ndarray, lon: np.ndarray, h: np.ndarray) -> np.ndarray:
+    phi, lam = np.radians(lat), np.radians(lon)
+    n = _A / np.sqrt(1.0 - _E2 * np.sin(phi) ** 2)
+    return np.stack(
+        [(n + h) * np.cos(phi) * np.cos(lam), (n + h) * np.cos(phi) * np.sin(lam), (n * (1 - _E2) + h) * np.sin(phi)],
+        axis=-1,
+    )
+
+
+def _enu_basis(lat0: float, lon0: float) -> np.ndarray:
+    """Rows: east, north, up unit vectors in ECEF at the origin."""
+    phi, lam = math.radians(lat0), math.radians(lon0)
+    sp, cp, sl, cl = math.sin(phi), math.cos(phi), math.sin(lam), math.cos(lam)
+    return np.array([[-sl, cl, 0.0], [-sp * cl, -sp * sl, cp], [cp * cl, cp * sl, sp]])
+
+
+def enu_to_wgs84(enu: np.ndarray, lat0: float, lon0: float, alt0: float) -> np.ndarray:
+    """(N, 3) local east, north, up metres to (N, 3) latitude, longitude (degrees), height (m)."""
+    enu = np.atleast_2d(np.asarray(enu, dtype=np.float64))
+    xyz = _ecef(np.array(lat0), np.array(lon0), np.array(alt0)) + enu @ _enu_basis(lat0, lon0)
+    x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    p = np.hypot(x, y)
+    lon = np.arctan2(y, x)
+    # Bowring's start, then Newton-like refinement: sub-millimetre everywhere near the surface.
+    theta = np.arctan2(z * _A, p * _B)
+    lat = np.arctan2(z + _EP2 * _B * np.sin(theta) ** 3, p - _E2 * _A * np.cos(theta) ** 3)
+    for _ in range(3):
+        n = _A / np.sqrt(1.0 - _E2 * np.sin(lat) ** 2)
+        h = p / np.cos(lat) - n
+        lat = np.arctan2(z, p * (1.0 - _E2 * n / (n + h)))
+    n = _A / np.sqrt(1.0 - _E2 * np.sin(lat) ** 2)
+    h = p / np.cos(lat) - n
+    return np.column_stack([np.degrees(lat), np.degrees(lon), h])
+
+
+def wgs84_to_enu(lla: np.ndarray, lat0: float, lon0: float, alt0: float) -> np.ndarray:
+    """(N, 3) latitude, longitude (degrees), height (m) to local east, north, up metres."""
+    lla = np.atleast_2d(np.asarray(lla, dtype=np.float64))
+    d = _ecef(lla[:, 0], lla[:, 1], lla[:, 2]) - _ecef(np.array(lat0), np.array(lon0), np.array(alt0))
+    return d @ _enu_basis(lat0, lon0).T
+
+
+@dataclass(frozen=True)
+class PhotoMeta:
+    """What a drone camera writes into each photo."""
+
+    lat: float
+    lon: float
+    alt: float
+    focal_mm: float
+    sensor_width_mm: float
+    width: int
+    height: int
+    make: str = "debris-twin"
+    model: str = "synthetic"
+    time: datetime | None = None
+
+
+def _dms(value: float) -> tuple:
+    from PIL.TiffImagePlugin import IFDRational
+
+    value = abs(value)
+    degrees = int(value)
+    minutes_full = (value - degrees) * 60.0
+    minutes = int(minutes_full)
+    micro_seconds = round((minutes_full - minutes) * 60.0 * 1_000_000)
+    if micro_seconds >= 60_000_000:  # rounding carried into the next minute
+        micro_seconds -= 60_000_000
+        minutes += 1
+    if minutes >= 60:
+        minutes -= 60
+        degrees += 1
+    return (IFDRational(degrees, 1), IFDRational(minutes, 1), IFDRational(micro_seconds, 1_000_000))
+
+
+def exif_bytes(meta: PhotoMeta) -> bytes:
+    """The EXIF block (b'Exif\\0\\0' + TIFF) of one photo: GPS, focal length, size, camera, time."""
+    from PIL import Image
+    from PIL.TiffImagePlugin import IFDRational
+
+    exif = Image.Exif()
+    exif[_TAG_MAKE] = meta.make
+    exif[_TAG_MODEL] = meta.model
+    exif[_TAG_SOFTWARE] = "debris-twin make_site"
+    stamp = (meta.time or datetime(2024, 8, 1, 12, 0, 0)).strftime("%Y:%m:%d %H:%M:%S")
+    exif[_TAG_DATETIME] = stamp
+    ex = exif.get_ifd(EXIF_IFD)
+    ex[_TAG_DATETIME_ORIGINAL] = stamp
+    ex[_TAG_FOCAL] = IFDRational(round(meta.focal_mm * 1000), 1000)
+    # 35 mm equivalent: the same angle of view across a 36 mm wide frame.
+    ex[_TAG_FOCAL35] = max(1, round(meta.focal_mm * 36.0 / meta.sensor_width_mm))
+    pixels_per_mm = IFDRational(round(meta.width * 1_000_000), round(meta.sensor_width_mm * 1_000_000))
+    ex[_TAG_FPX] = pixels_per_mm
+    ex[_TAG_FPY] = pixels_per_mm  # square pixels
+    ex[_TAG_FPUNIT] = _FPUNIT_MM
+    ex[_TAG_PIXX] = int(meta.width)
+    ex[_TAG_PIXY] = int(meta.height)
+    gps = exif.get_ifd(GPS_IFD)
+    gps[0] = b"\x02\x03\x00\x00"
+    gps[1] = "N" if meta.lat >= 0 else "S"
+    gps[2] = _dms(meta.lat)
+    gps[3] = "E" if meta.lon >= 0 else "W"
+    gps[4] = _dms(meta.lon)
+    gps[5] = b"\x00" if meta.alt >= 0 else b"\x01"
+    gps[6] = IFDRational(round(abs(meta.alt) * 1000), 1000)
+    gps[18] = "WGS-84"
+    return exif.tobytes()
+
+
+def insert_exif(jpeg: bytes, exif: bytes) -> bytes:
+    """The JPEG with its EXIF APP1 segment replaced by `exif` (b'Exif\\0\\0' + TIFF); pixels untouched."""
+    if jpeg[:2] != b"\xff\xd8":
+        raise ValueError("not a JPEG (no SOI marker)")
+    if not exif.startswith(b"Exif\x00\x00"):
+        raise ValueError("EXIF block must start with b'Exif\\0\\0'")
+    if len(exif) + 2 > 0xFFFF:
+        raise ValueError("EXIF block too large for one APP1 segment")
+    pos = 2
+    head = bytearray(b"\xff\xd8")
+    keep = bytearray()
+    # Walk the marker segments before the image data; drop old EXIF, keep JFIF first as the standard asks.
+    while pos + 4 <= len(jpeg) and jpeg[pos] == 0xFF and jpeg[pos + 1] in range(0xE0, 0xF0):
+        marker = jpeg[pos + 1]
+        size = int.from_bytes(jpeg[pos + 2 : pos + 4], "big")
+        segment = jpeg[pos : pos + 2 + size]
+        if marker == 0xE0 and not keep:
+            head += segment
+        elif not (marker == 0xE1 and segment[4:10] == b"Exif\x00\x00"):
+            keep += segment
+        pos += 2 + size
+    app1 = b"\xff\xe1" + (len(exif) + 2).to_bytes(2, "big") + exif
+    return bytes(head) + app1 + bytes(keep) + jpeg[pos:]
+
+
+def write_jpeg_with_exif(source: str | os.PathLike[str], target: str | os.PathLike[str], meta: PhotoMeta) -> None:
+    """Copy a JPEG to `target` (atomically) with this photo's EXIF."""
+    data = insert_exif(Path(source).read_bytes(), exif_bytes(meta))
+    with atomic_write(target, "wb") as handle:
+        handle.write(data)
+
+
+def _rational(value: object) -> float:
+    return float(value)  # IFDRational and plain numbers alike
+
+
+@dataclass(frozen=True)
+class ReadMeta:
+    lat: float
+    lon: float
+    alt: float
+    focal_mm: float | None
+    focal_35mm: int | None
+    focal_px: float | None
+
+
+def read_exif(path: str | os.PathLike[str]) -> ReadMeta:
+    """GPS position (WGS84 degrees, m) and focal length (mm, 35 mm equivalent, pixels) of a photo."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as image:
+            exif = image.getexif()
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read image ({exc})") from None
+    gps = exif.get_ifd(GPS_IFD)
+    if 2 not in gps or 4 not in gps:
+        raise InputError(f"{path}: no GPS position in EXIF")
+
+    def degrees(dms: Sequence, ref: str, negative: str) -> float:
+        d, m, s = (_rational(v) for v in dms)
+        value = d + m / 60.0 + s / 3600.0
+        return -value if ref == negative else value
+
+    lat = degrees(gps[2], gps.get(1, "N"), "S")
+    lon = degrees(gps[4], gps.get(3, "E"), "W")
+    alt = _rational(gps.get(6, 0.0))
+    if gps.get(5, b"\x00") in (b"\x01", 1):
+        alt = -alt
+    ex = exif.get_ifd(EXIF_IFD)
+    focal = _rational(ex[_TAG_FOCAL]) if _TAG_FOCAL in ex else None
+    focal35 = int(ex[_TAG_FOCAL35]) if _TAG_FOCAL35 in ex else None
+    focal_px = None
+    if focal is not None and _TAG_FPX in ex and int(ex.get(_TAG_FPUNIT, 0)) == _FPUNIT_MM:
+        focal_px = focal * _rational(ex[_TAG_FPX])
+    return ReadMeta(lat, lon, alt, focal, focal35, focal_px)
+
+
+def write_geo_txt(path: str | os.PathLike[str], names: Sequence[str], lla: np.ndarray) -> None:
+    """OpenDroneMap's geo.txt: a CRS line, then `image_name lon lat alt` per image (WGS84)."""
+    lla = np.asarray(lla, dtype=np.float64)
+    lines = ["EPSG:4326"]
+    lines += [f"{name} {lon:.9f} {lat:.9f} {alt:.4f}" for name, (lat, lon, alt) in zip(names, lla, strict=True)]
+    with atomic_write(path, "w") as handle:
+        handle.write("\n".join(lines) + "\n")
+
+
+def read_geo_txt(path: str | os.PathLike[str]) -> dict[str, tuple[float, float, float]]:
+    """{image name: (lat, lon, alt)} from an ODM geo.txt in EPSG:4326."""
+    text = Path(path).read_text(encoding="utf-8").splitlines()
+    if not text or text[0].strip().upper() not in ("EPSG:4326", "WGS84"):
+        raise InputError(f"{path}: first line must be EPSG:4326")
+    out: dict[str, tuple[float, float, float]] = {}
+    for number, line in enumerate(text[1:], start=2):
+        words = line.split()
+        if not words:
+            continue
+        if len(words) < 4:
+            raise InputError(f"{path}: line {number}: expected 'name lon lat alt'")
+        try:
+            lon, lat, alt = float(words[1]), float(words[2]), float(words[3])
+        except ValueError:
+            raise InputError(f"{path}: line {number}: lon, lat, alt must be numbers") from None
+        out[words[0]] = (lat, lon, alt)
+    return out
+
