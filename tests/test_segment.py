@@ -1,0 +1,179 @@
+"""Inference with onnxruntime on tiny models built here with onnx's helper, and the model contract."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+onnx = pytest.importorskip("onnx")
+from onnx import TensorProto, helper, numpy_helper  # noqa: E402
+
+from debris_twin.cli import main  # noqa: E402
+from debris_twin.errors import InputError  # noqa: E402
+from debris_twin.segment import load_segmenter, segment_image  # noqa: E402
+from debris_twin.tables import load_classes  # noqa: E402
+
+CLASSES = load_classes()
+
+
+def _model(path, layers, in_channels=3, out_channels=6, metadata=None, in_type=TensorProto.FLOAT, fixed=None,
+           extra_input=False):  # fmt: skip
+    """A chain of conv layers [(weight (O, I, k, k), bias)], ReLU between, dynamic N, H, W unless fixed."""
+    nodes, inits = [], []
+    name = "image"
+    if in_type != TensorProto.FLOAT:  # a model that wants another input type, and says so
+        nodes.append(helper.make_node("Cast", ["image"], ["image_f"], to=TensorProto.FLOAT))
+        name = "image_f"
+    for index, (weight, bias) in enumerate(layers):
+        k = weight.shape[-1]
+        inits += [numpy_helper.from_array(weight.astype(np.float32), f"w{index}"),
+                  numpy_helper.from_array(bias.astype(np.float32), f"b{index}")]  # fmt: skip
+        out = "logits" if index == len(layers) - 1 else f"h{index}"
+        nodes.append(helper.make_node("Conv", [name, f"w{index}", f"b{index}"], [out], pads=[k // 2] * 4))
+        if out != "logits":
+            nodes.append(helper.make_node("Relu", [out], [out + "r"]))
+            out += "r"
+        name = out
+    h, w = fixed or ("h", "w")
+    inputs = [helper.make_tensor_value_info("image", in_type, ["n", in_channels, h, w])]
+    if extra_input:
+        inputs.append(helper.make_tensor_value_info("other", TensorProto.FLOAT, [1]))
+    graph = helper.make_graph(nodes, "tiny", inputs,
+                              [helper.make_tensor_value_info("logits", TensorProto.FLOAT, ["n", out_channels, h, w])],
+                              inits)  # fmt: skip
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    if metadata is not None:
+        helper.set_model_props(model, {"debris_twin": json.dumps(metadata)})
+    onnx.save(model, path)
+    return path
+
+
+IDENTITY_META = {"mean": [0, 0, 0], "std": [1, 1, 1], "input_size": 64, "stride": 1}
+# Logit k = w_k . rgb + b_k: pixels pick the class whose colour direction they match best.
+COLOUR_W = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0], [0, 1, 1]], np.float32)
+COLOUR_B = np.array([0.3, -0.5, -0.5, -0.5, -1.2, -1.2], np.float32)
+
+
+def _linear_model(tmp_path, **kw):
+    return _model(tmp_path / "lin.onnx", [(COLOUR_W[:, :, None, None], COLOUR_B)], **kw)
+
+
+def _blocks():
+    image = np.zeros((64, 96, 3), np.uint8)
+    colours = [(30, 30, 30), (230, 20, 20), (20, 230, 20), (20, 20, 230), (230, 230, 20), (20, 230, 230)]
+    for k, colour in enumerate(colours):
+        image[:, 16 * k : 16 * (k + 1)] = colour
+    return image
+
+
+def test_tiny_model_gives_the_expected_masks(tmp_path):
+    model = load_segmenter(_linear_model(tmp_path, metadata={**IDENTITY_META, "input_size": 96}), CLASSES)
+    labels, probs = segment_image(model, _blocks())
+    assert labels.shape == (64, 96) and labels.dtype == np.uint8
+    assert probs.shape == (6, 64, 96)
+    np.testing.assert_allclose(probs.sum(axis=0), 1, atol=1e-5)
+    x = _blocks()[0, 8::16].astype(np.float32) / 255  # one pixel per block
+    expected = np.argmax(x @ COLOUR_W.T + COLOUR_B, axis=1)
+    assert expected.tolist() == [0, 1, 2, 3, 4, 5]
+    for k in range(6):
+        assert np.all(labels[:, 16 * k + 2 : 16 * (k + 1) - 2] == expected[k])
+
+
+def test_resized_run_labels_the_full_image(tmp_path):
+    model = load_segmenter(_linear_model(tmp_path, metadata={**IDENTITY_META, "input_size": 48}), CLASSES)
+    big = cv2.resize(_blocks(), (384, 256), interpolation=cv2.INTER_NEAREST)
+    labels, _ = segment_image(model, big)
+    assert labels.shape == (256, 384)
+    for k in range(6):
+        assert np.all(labels[:, 64 * k + 8 : 64 * (k + 1) - 8] == k)
+
+
+def test_class_ids_from_metadata_map_the_channels(tmp_path):
+    weight = COLOUR_W[[0, 1, 3]][:, :, None, None]
+    path = _model(tmp_path / "m.onnx", [(weight, COLOUR_B[[0, 1, 3]])], out_channels=3,
+                  metadata={**IDENTITY_META, "input_size": 96, "class_ids": [0, 4, 5]})  # fmt: skip
+    labels, probs = segment_image(load_segmenter(path, CLASSES), _blocks())
+    assert probs.shape[0] == 3
+    assert labels[32, 24] == 4 and labels[32, 56] == 5 and labels[32, 8] == 0
+
+
+def test_tiles_and_whole_image_agree_away_from_seams(tmp_path):
+    rng = np.random.default_rng(0)
+    layers = [(rng.normal(0, 0.5, (8, 3, 3, 3)), rng.normal(0, 0.1, 8)),
+              (rng.normal(0, 0.5, (6, 8, 3, 3)), rng.normal(0, 0.1, 6))]  # fmt: skip
+    meta = {"mean": [0.5] * 3, "std": [0.1] * 3, "input_size": 200, "stride": 1}
+    model = load_segmenter(_model(tmp_path / "c.onnx", layers, metadata=meta), CLASSES)
+    image = cv2.GaussianBlur(rng.integers(0, 256, (150, 200, 3), dtype=np.uint8), (5, 5), 1.5)
+    whole, _ = segment_image(model, image)
+    tiled, _ = segment_image(model, image, tile=64)
+    # Tiles of 64 with an overlap of 16 start at 0, 48, 96, 136 (x) and 0, 48, 86 (y).
+    away = np.ones(image.shape[:2], bool)
+    for seam in (48, 64, 96, 112, 136, 160):
+        away[:, max(seam - 3, 0) : seam + 3] = False
+    for seam in (48, 64, 86, 96, 112):
+        away[max(seam - 3, 0) : seam + 3, :] = False
+    assert np.array_equal(whole[away], tiled[away])
+    assert np.mean(whole == tiled) > 0.995
+    assert len(np.unique(whole)) >= 4  # the comparison is not trivially one class
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"out_channels": 5}, "outputs 5 classes but the class table"),
+        ({"in_channels": 1}, "input shape is"),
+        ({"in_type": TensorProto.DOUBLE}, "the contract is float32"),
+        ({"extra_input": True}, "model has 2 inputs"),
+        ({"metadata": {"class_ids": [0, 1, 2, 3, 4, 9]}}, "model class ids [9] are not in the class table"),
+        ({"metadata": {"class_names": ["background", "plywood"]}}, "model calls class 1 'plywood'"),
+    ],
+)
+def test_contract_check_names_what_differs(tmp_path, kwargs, message):
+    in_channels = kwargs.get("in_channels", 3)
+    out_channels = kwargs.get("out_channels", 6)
+    weight = np.zeros((out_channels, in_channels, 1, 1), np.float32)
+    path = _model(tmp_path / "bad.onnx", [(weight, np.zeros(out_channels))], **kwargs)
+    with pytest.raises(InputError, match=message.replace("[", r"\[").replace("]", r"\]")) as info:
+        load_segmenter(path, CLASSES)
+    assert str(path) in str(info.value)
+
+
+def test_not_a_model(tmp_path):
+    (tmp_path / "x.onnx").write_bytes(b"garbage")
+    with pytest.raises(InputError, match="not a loadable ONNX model"):
+        load_segmenter(tmp_path / "x.onnx", CLASSES)
+
+
+def test_cli_writes_masks_and_probabilities_and_resumes(tmp_path, capsys):
+    images = tmp_path / "images"
+    images.mkdir()
+    for k in range(3):
+        cv2.imwrite(str(images / f"{k:04d}.jpg"), cv2.cvtColor(np.roll(_blocks(), 16 * k, axis=1), cv2.COLOR_RGB2BGR),
+                    [cv2.IMWRITE_JPEG_QUALITY, 100])  # fmt: skip
+    (images / "broken.jpg").write_bytes(b"not a jpeg")
+    model = _linear_model(tmp_path, metadata={**IDENTITY_META, "input_size": 96})
+    args = ["segment", str(images), "-o", str(tmp_path / "masks"), "--model", str(model), "--probs"]
+    assert main(args) == 0
+    err = capsys.readouterr().err
+    assert "skipped 1 unreadable images: broken.jpg" in err
+    mask = cv2.imread(str(tmp_path / "masks" / "0001.png"), cv2.IMREAD_UNCHANGED)
+    assert mask.dtype == np.uint8 and mask.shape == (64, 96)
+    assert mask[32, 16 * 2 + 8] == 1  # the red block, rolled by one block
+    with np.load(tmp_path / "masks" / "0001.npz") as data:
+        assert data["probs"].dtype == np.float16 and data["probs"].shape == (6, 64, 96)
+        assert np.array_equal(np.argmax(data["probs"], axis=0).astype(np.uint8), mask)
+    before = (tmp_path / "masks" / "0000.png").stat().st_mtime_ns
+    assert main(args) == 0
+    assert "reused 3" in capsys.readouterr().out
+    assert (tmp_path / "masks" / "0000.png").stat().st_mtime_ns == before
+
+
+def test_cli_bad_input(tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    model = _linear_model(tmp_path)
+    assert main(["segment", str(tmp_path / "empty"), "-o", str(tmp_path / "m"), "--model", str(model)]) == 2
+    assert "no images" in capsys.readouterr().err
+    assert main(["segment", str(tmp_path / "empty"), "-o", str(tmp_path / "m"), "--model", str(tmp_path / "no")]) == 2
+    assert "no such model file" in capsys.readouterr().err
