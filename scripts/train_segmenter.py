@@ -1,0 +1,274 @@
+"""Train the debris segmentation network on rendered synthetic sites and export it to ONNX.
+
+    pip install -e '.[train]'
+    python scripts/train_segmenter.py --train SITEDIR... --val SITEDIR... -o WORKDIR [--minutes 40] [--resume]
+    python scripts/train_segmenter.py --export WORKDIR/best.pt -o core/models/segmenter.onnx
+
+A SITEDIR is what scripts/make_site.py writes: images/NNNN.jpg and truth/labels/NNNN.png. The
+validation sites must be other sites (other seeds) than the training ones; the log reports IoU per
+class on them after every epoch. Domain randomisation (scale, crop, flips, 90-degree turns, colour,
+gamma, blur, noise, JPEG) keeps the network from learning the renderer. Checkpoints are written
+every epoch (atomically), so `--resume` continues an interrupted run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import math
+import os
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch.nn import functional as F  # noqa: N812
+
+try:
+    from debris_twin.segment import METADATA_KEY, iou_per_class
+    from debris_twin.segnet import SegNet
+    from debris_twin.tables import load_classes
+except ImportError:  # run from a checkout without the package installed
+    raise SystemExit("install the project first: pip install -e '.[train]'") from None
+
+MEAN = np.array([0.485, 0.456, 0.406], np.float32)
+STD = np.array([0.229, 0.224, 0.225], np.float32)
+STRIDE = 32
+
+
+def site_pairs(sites: list[Path]) -> list[tuple[Path, Path]]:
+    pairs = []
+    for site in sites:
+        labels = site / "truth" / "labels"
+        for image in sorted((site / "images").glob("*.jpg")):
+            label = labels / f"{image.stem}.png"
+            if label.is_file():
+                pairs.append((image, label))
+    if not pairs:
+        raise SystemExit(f"no image/label pairs under {', '.join(map(str, sites))}")
+    return pairs
+
+
+def load_pair(pair: tuple[Path, Path], long_side: int) -> tuple[np.ndarray, np.ndarray]:
+    image = cv2.cvtColor(cv2.imread(str(pair[0]), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    label = cv2.imread(str(pair[1]), cv2.IMREAD_UNCHANGED)
+    scale = long_side / max(image.shape[:2])
+    size = (int(round(image.shape[1] * scale)), int(round(image.shape[0] * scale)))
+    image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+    return image, cv2.resize(label, size, interpolation=cv2.INTER_NEAREST)
+
+
+def augment(image: np.ndarray, label: np.ndarray, crop: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """One randomised view of a training pair: geometry, then photometry (never the labels' values)."""
+    scale = float(np.exp(rng.uniform(np.log(0.6), np.log(1.6))))
+    h, w = image.shape[:2]
+    size = (max(int(w * scale), crop), max(int(h * scale), crop))
+    image = cv2.resize(image, size, interpolation=cv2.INTER_LINEAR)
+    label = cv2.resize(label, size, interpolation=cv2.INTER_NEAREST)
+    # Crops centred on debris half of the time: debris is a few per cent of the pixels.
+    debris = np.argwhere(label > 0)
+    if len(debris) and rng.random() < 0.5:
+        cy, cx = debris[rng.integers(len(debris))]
+        y0 = int(np.clip(cy - crop // 2 + rng.integers(-crop // 4, crop // 4 + 1), 0, size[1] - crop))
+        x0 = int(np.clip(cx - crop // 2 + rng.integers(-crop // 4, crop // 4 + 1), 0, size[0] - crop))
+    else:
+        y0 = int(rng.integers(0, size[1] - crop + 1))
+        x0 = int(rng.integers(0, size[0] - crop + 1))
+    image = image[y0 : y0 + crop, x0 : x0 + crop]
+    label = label[y0 : y0 + crop, x0 : x0 + crop]
+    turns = int(rng.integers(4))
+    image, label = np.rot90(image, turns), np.rot90(label, turns)
+    if rng.random() < 0.5:
+        image, label = image[:, ::-1], label[:, ::-1]
+    x = image.astype(np.float32) / 255.0
+    hsv = cv2.cvtColor(x, cv2.COLOR_RGB2HSV)
+    hsv[..., 0] = (hsv[..., 0] + rng.uniform(-18, 18)) % 360
+    hsv[..., 1] = np.clip(hsv[..., 1] * rng.uniform(0.6, 1.4), 0, 1)
+    x = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
+    x = x * rng.uniform(0.6, 1.4) + rng.uniform(-0.12, 0.12)  # exposure and offset
+    x = np.clip(x, 0, 1) ** rng.uniform(0.7, 1.4)  # gamma
+    x = x * rng.uniform(0.85, 1.15, size=3)  # white balance
+    if rng.random() < 0.3:
+        x = cv2.GaussianBlur(x, (0, 0), rng.uniform(0.5, 1.8))
+    if rng.random() < 0.5:
+        x = x + rng.normal(0, rng.uniform(0.005, 0.04), size=x.shape)
+    x = np.clip(x, 0, 1)
+    if rng.random() < 0.5:
+        quality = [cv2.IMWRITE_JPEG_QUALITY, int(rng.integers(35, 95))]
+        _, data = cv2.imencode(".jpg", (x * 255).astype(np.uint8), quality)
+        x = cv2.imdecode(data, cv2.IMREAD_UNCHANGED).astype(np.float32) / 255.0
+    return np.ascontiguousarray(x, dtype=np.float32), np.ascontiguousarray(label)
+
+
+def to_tensor(images: list[np.ndarray]) -> torch.Tensor:
+    batch = (np.stack(images) - MEAN) / STD
+    return torch.from_numpy(np.ascontiguousarray(batch.transpose(0, 3, 1, 2), dtype=np.float32))
+
+
+def evaluate(model: SegNet, pairs: list[tuple[Path, Path]], long_side: int, class_ids: list[int]) -> dict[int, float]:
+    """IoU per class over all validation pixels, at the size the model will run at."""
+    model.eval()
+    predicted, truth = [], []
+    with torch.no_grad():
+        for pair in pairs:
+            image, label = load_pair(pair, long_side)
+            h, w = image.shape[:2]
+            ph, pw = (-h) % STRIDE, (-w) % STRIDE
+            padded = np.pad(image, ((0, ph), (0, pw), (0, 0)), mode="reflect").astype(np.float32) / 255
+            logits = model(to_tensor([padded]))[0, :, :h, :w]
+            predicted.append(np.asarray(class_ids, np.uint8)[logits.argmax(0).numpy()])
+            truth.append(label)
+    model.train()
+    return iou_per_class(np.concatenate([p.ravel() for p in predicted]), np.concatenate([t.ravel() for t in truth]),
+                         class_ids)  # fmt: skip
+
+
+def save_atomic(obj: object, path: Path) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def train(args: argparse.Namespace) -> None:
+    classes = load_classes()
+    class_ids = [c.id for c in classes.classes]
+    torch.manual_seed(args.seed)
+    rng = np.random.default_rng(args.seed)
+    torch.set_num_threads(os.cpu_count() or 1)
+    train_pairs = site_pairs(args.train)
+    val_pairs = site_pairs(args.val)
+    overlap = {p[0].resolve().parent.parent for p in train_pairs} & {p[0].resolve().parent.parent for p in val_pairs}
+    if overlap:
+        raise SystemExit(f"validation sites are also training sites: {sorted(map(str, overlap))}")
+    print(f"{len(train_pairs)} training images, {len(val_pairs)} held-out images")
+    cache = [load_pair(p, args.long_side) for p in train_pairs]
+    pixel_counts = np.bincount(np.concatenate([lab.ravel() for _, lab in cache]), minlength=len(class_ids))
+    # Inverse square-root frequency: rare debris classes count without swamping the background.
+    weights = 1.0 / np.sqrt(np.maximum(pixel_counts / pixel_counts.sum(), 1e-4))
+    weights = torch.tensor(weights / weights.mean(), dtype=torch.float32)
+
+    model = SegNet(len(class_ids))
+    optimiser = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=1e-4)
+    args.out.mkdir(parents=True, exist_ok=True)
+    last, best_path, log_path = args.out / "last.pt", args.out / "best.pt", args.out / "log.csv"
+    start_epoch, best, spent = 0, -1.0, 0.0
+    if args.resume and last.is_file():
+        state = torch.load(last, weights_only=False)
+        model.load_state_dict(state["model"])
+        optimiser.load_state_dict(state["optimiser"])
+        start_epoch, best, spent = state["epoch"] + 1, state["best"], state["seconds"]
+        rng = np.random.default_rng(args.seed + start_epoch)
+        print(f"resumed after epoch {state['epoch']} ({spent / 60:.1f} min so far)")
+    budget = args.minutes * 60
+    total_steps = max(1, args.epochs * args.steps)
+    for epoch in range(start_epoch, args.epochs):
+        if spent >= budget:
+            print(f"time budget of {args.minutes} min spent")
+            break
+        began = time.perf_counter()
+        losses = []
+        for step in range(args.steps):
+            lr = args.lr * 0.5 * (1 + math.cos(math.pi * min(1.0, (epoch * args.steps + step) / total_steps)))
+            for group in optimiser.param_groups:
+                group["lr"] = lr
+            picks = rng.integers(0, len(cache), size=args.batch)
+            views = [augment(*cache[i], args.crop, rng) for i in picks]
+            x = to_tensor([v[0] for v in views])
+            y = torch.from_numpy(np.stack([v[1] for v in views]).astype(np.int64))
+            loss = F.cross_entropy(model(x), y, weight=weights)
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+            losses.append(loss.item())
+        ious = evaluate(model, val_pairs, args.long_side, class_ids)
+        debris = [ious[i] for i in class_ids if i != 0 and not math.isnan(ious[i])]
+        miou = float(np.mean(debris)) if debris else 0.0
+        spent += time.perf_counter() - began
+        row = {"epoch": epoch, "loss": float(np.mean(losses)), "lr": lr, "miou_debris": miou, "minutes": spent / 60,
+               **{f"iou_{classes[i].name}": ious[i] for i in class_ids}}  # fmt: skip
+        new_log = not log_path.is_file() or epoch == 0
+        with open(log_path, "w" if new_log else "a", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=list(row))
+            if new_log:
+                writer.writeheader()
+            writer.writerow(row)
+        print(f"epoch {epoch}: loss {row['loss']:.3f}, debris mIoU {miou:.3f} "
+              + " ".join(f"{classes[i].name}={ious[i]:.2f}" for i in class_ids) + f" ({spent / 60:.1f} min)")
+        if miou > best:
+            best = miou
+            save_atomic({"model": model.state_dict(), "epoch": epoch, "miou": miou, "ious": ious,
+                         "long_side": args.long_side, "train_sites": [str(s) for s in args.train],
+                         "val_sites": [str(s) for s in args.val], "images": len(train_pairs)}, best_path)  # fmt: skip
+        save_atomic({"model": model.state_dict(), "optimiser": optimiser.state_dict(), "epoch": epoch, "best": best,
+                     "seconds": spent}, last)  # fmt: skip
+    print(f"best held-out debris mIoU {best:.3f}; checkpoint {best_path}")
+
+
+def export(checkpoint: Path, out: Path) -> None:
+    import onnx
+
+    classes = load_classes()
+    class_ids = [c.id for c in classes.classes]
+    state = torch.load(checkpoint, weights_only=False)
+    model = SegNet(len(class_ids))
+    model.load_state_dict(state["model"])
+    model.eval()
+    size = int(state.get("long_side", 800))
+    dummy = torch.zeros(1, 3, STRIDE * 8, STRIDE * 10)
+    buffer = io.BytesIO()
+    torch.onnx.export(model, (dummy,), buffer, input_names=["image"], output_names=["logits"], opset_version=17,
+                      dynamic_axes={"image": {0: "n", 2: "h", 3: "w"}, "logits": {0: "n", 2: "h", 3: "w"}},
+                      dynamo=False)  # fmt: skip
+    proto = onnx.load_from_string(buffer.getvalue())
+    metadata = {
+        "class_ids": class_ids,
+        "class_names": [classes[i].name for i in class_ids],
+        "mean": MEAN.tolist(),
+        "std": STD.tolist(),
+        "input_size": size,
+        "stride": STRIDE,
+        "version": f"debris-twin segnet r18-fpn {time.strftime('%Y-%m-%d')}",
+        "architecture": "ResNet-18 encoder (torch.nn), FPN decoder width 96, bilinear upsampling",
+        "training_data": f"{state.get('images')} rendered images from synthetic sites {state.get('train_sites')}",
+        "held_out": {
+            "sites": state.get("val_sites"),
+            "iou": {classes[int(k)].name: v for k, v in state["ious"].items()},
+            "miou_debris": state["miou"],
+        },
+    }
+    onnx.helper.set_model_props(proto, {METADATA_KEY: json.dumps(metadata)})
+    tmp = out.with_suffix(".tmp")
+    onnx.save(proto, tmp)
+    os.replace(tmp, out)
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB), held-out debris mIoU {state['miou']:.3f}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--train", type=Path, nargs="+", help="training site folders")
+    parser.add_argument("--val", type=Path, nargs="+", help="held-out site folders (other seeds)")
+    parser.add_argument("-o", "--out", type=Path, required=True, help="work folder, or the .onnx file with --export")
+    parser.add_argument("--export", type=Path, default=None, metavar="CHECKPOINT", help="export a checkpoint to ONNX")
+    parser.add_argument("--epochs", type=int, default=60)
+    parser.add_argument("--steps", type=int, default=40, help="steps per epoch")
+    parser.add_argument("--batch", type=int, default=8)
+    parser.add_argument("--crop", type=int, default=256)
+    parser.add_argument("--long-side", type=int, default=800, help="image size the network learns and runs at")
+    parser.add_argument("--lr", type=float, default=2e-3)
+    parser.add_argument("--minutes", type=float, default=45.0, help="stop after this much training time")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--resume", action="store_true")
+    args = parser.parse_args()
+    if args.export:
+        export(args.export, args.out)
+    elif not args.train or not args.val:
+        parser.error("--train and --val are required for training")
+    else:
+        train(args)
+
+
+if __name__ == "__main__":
+    main()
