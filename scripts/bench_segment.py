@@ -1,0 +1,55 @@
+"""Benchmark: segmentation speed at 1600 x 1200 on this machine (target: 186 images in under 2 min).
+
+    python scripts/bench_segment.py [--model core/models/segmenter.onnx] [--images 24] [--size PX]
+
+Times `segment_image` (resize, normalise, network, probabilities back to full size, argmax) on
+synthetic 1600 x 1200 images, reports images per second and the projected time for the seed
+paper's 186 images. Optionally measures false alarms on a real image folder with no debris
+(`--negatives ../shared/data/brighton_beach/images`: the share of pixels labelled as debris).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+from debris_twin.segment import DEFAULT_MODEL, list_images, load_segmenter, read_rgb, segment_image
+from debris_twin.tables import load_classes
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", type=Path, default=DEFAULT_MODEL)
+    parser.add_argument("--images", type=int, default=24)
+    parser.add_argument("--size", type=int, default=None)
+    parser.add_argument("--tile", type=int, default=None)
+    parser.add_argument("--negatives", type=Path, default=None, help="real images without debris")
+    args = parser.parse_args()
+    model = load_segmenter(args.model, load_classes())
+    rng = np.random.default_rng(0)
+    image = rng.integers(0, 256, (1200, 1600, 3), dtype=np.uint8)
+    segment_image(model, image, args.size, args.tile)  # warm-up: onnxruntime plans on the first run
+    start = time.perf_counter()
+    for _ in range(args.images):
+        segment_image(model, image, args.size, args.tile)
+    per_image = (time.perf_counter() - start) / args.images
+    size = args.size or model.input_size
+    print(f"model {args.model.name}, network input long side {size} px{f', tiles {args.tile}' if args.tile else ''}")
+    print(f"1600 x 1200: {per_image:.3f} s per image, {1 / per_image:.2f} images/s; "
+          f"186 images: {186 * per_image:.0f} s (target < 120 s)")  # fmt: skip
+    if args.negatives:
+        debris = total = 0
+        for path in list_images(args.negatives):
+            rgb = read_rgb(path)
+            labels, _ = segment_image(model, rgb, args.size, args.tile)
+            debris += int(np.count_nonzero(labels))
+            total += labels.size
+        print(f"false alarms on {args.negatives}: {100 * debris / total:.3f} % of pixels labelled as debris "
+              f"(target < 1 %)")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
