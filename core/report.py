@@ -1,0 +1,224 @@
+"""report.html: one self-contained page a safety director can act on and forward (images embedded).
+
+It reads what the stages left in a work dir (debris.csv with risk columns, risk.ply's metadata,
+heatmaps, renders, run.json) and writes a ranked action list, per-class totals, the heatmaps, the
+method and its limits, and the run's provenance. Plots are matplotlib PNGs; the page prints to PDF
+on A4 or Letter (print CSS: no backgrounds needed, page breaks before large sections).
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+import json
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .atomic import atomic_write
+from .debris_table import read_table
+from .errors import InputError
+from .plyio import GeoOrigin, read_ply
+from .tables import ClassTable, load_categories, load_classes
+
+STYLE = """
+body { font-family: Helvetica, Arial, sans-serif; color: #222; margin: 2em auto; max-width: 60em; line-height: 1.4; }
+h1 { font-size: 1.7em; margin-bottom: 0.2em; } h2 { border-bottom: 2px solid #444; padding-bottom: 0.1em; }
+.sub { color: #555; margin-top: 0; }
+table { border-collapse: collapse; width: 100%; font-size: 0.9em; margin: 0.6em 0 1.2em; }
+th, td { border-bottom: 1px solid #ccc; padding: 0.25em 0.5em; text-align: right; }
+th { background: #eee; } td.l, th.l { text-align: left; }
+.urgent { background: #fde0dc; } .high { background: #fff1d6; }
+.box { border: 1px solid #bbb; padding: 0.6em 1em; margin: 1em 0; background: #fafafa; }
+img { max-width: 100%; } figure { margin: 1em 0; page-break-inside: avoid; }
+figcaption { color: #555; font-size: 0.85em; }
+.grid { display: grid; grid-template-columns: 1fr 1fr; gap: 1em; }
+@media print { body { margin: 0; max-width: none; font-size: 10pt; } h2 { page-break-before: always; }
+  h2.first { page-break-before: avoid; } tr { page-break-inside: avoid; } .grid { grid-template-columns: 1fr 1fr; } }
+"""
+
+
+@dataclass
+class _Row:
+    raw: dict
+    rank: int = 0
+
+    def __getitem__(self, key: str) -> object:
+        return self.raw[key]
+
+
+def _embed_png(path: Path) -> str:
+    return "data:image/png;base64," + base64.b64encode(path.read_bytes()).decode("ascii")
+
+
+def _figure_png(fig: object) -> str:
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=110, bbox_inches="tight")  # type: ignore[attr-defined]
+    return "data:image/png;base64," + base64.b64encode(buffer.getvalue()).decode("ascii")
+
+
+def _energy_text(joules: float) -> str:
+    if joules <= 0:
+        return "0"
+    for unit, scale in (("MJ", 1e6), ("kJ", 1e3)):
+        if joules >= scale:
+            return f"{joules / scale:.1f} {unit}"
+    return f"{joules:.0f} J"
+
+
+def _lat_lon(geo: GeoOrigin | None, x: float, y: float, z: float) -> str:
+    if geo is None or geo.lat is None or geo.lon is None:
+        return ""
+    # Small-offset ENU to geodetic (metres to degrees on the WGS84 ellipsoid at the origin).
+    a, f = 6378137.0, 1 / 298.257223563
+    e2 = f * (2 - f)
+    lat = math.radians(geo.lat)
+    n = a / math.sqrt(1 - e2 * math.sin(lat) ** 2)
+    m = a * (1 - e2) / (1 - e2 * math.sin(lat) ** 2) ** 1.5
+    d_lat = math.degrees(y / m)
+    d_lon = math.degrees(x / (n * math.cos(lat)))
+    return f"{geo.lat + d_lat:.6f}, {geo.lon + d_lon:.6f}"
+
+
+def _category_plot(rows: list[dict], classes: ClassTable, keys: list[str]) -> str:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.5, 3.6))
+    labels = [k.replace("ke_cat", "Cat ").replace("_J", "") for k in keys]
+    bottom = np.zeros(len(keys))
+    for debris in classes.debris:
+        values = np.array([sum(float(r[k]) for r in rows if r["class"] == debris.name) for k in keys]) / 1e3
+        if values.any():
+            ax.bar(labels, values, bottom=bottom, color=debris.color, label=debris.label)
+            bottom += values
+    ax.set_ylabel("total kinetic energy (kJ)")
+    ax.set_title("Energy the site's debris could carry, by category")
+    ax.legend(fontsize=8, frameon=False)
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    uri = _figure_png(fig)
+    plt.close(fig)
+    return uri
+
+
+def write_report(workdir: str | os.PathLike[str], out: str | os.PathLike[str] | None = None,
+                 classes: ClassTable | None = None) -> Path:  # fmt: skip
+    """Write WORKDIR/report.html (or `out`) from a work dir that has been through measure and risk."""
+    workdir = Path(workdir)
+    out = Path(out) if out is not None else workdir / "report.html"
+    classes = classes or load_classes()
+    categories = load_categories()
+    rows = read_table(workdir / "debris.csv")
+    keys = [f"ke_cat{c.number}_J" for c in categories if rows and f"ke_cat{c.number}_J" in rows[0]]
+    if rows and not keys:
+        raise InputError(f"{workdir / 'debris.csv'}: no per-category energies (run `debris-twin risk` first)")
+    risk_path = workdir / "risk.ply"
+    meta: dict = {}
+    geo = None
+    if risk_path.is_file():
+        risk = read_ply(risk_path)
+        meta, geo = risk.meta, risk.geo
+    run_info = json.loads((workdir / "run.json").read_text()) if (workdir / "run.json").is_file() else {}
+    design = keys[len(keys) // 2] if keys else None  # category 3: the first "major hurricane"
+
+    def urgency(r: dict) -> tuple:
+        flies = int(r["flies_from_cat"]) or 99
+        return (flies, -float(r[design]) if design else 0.0)
+
+    ranked = sorted(rows, key=urgency)
+    parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>Wind-borne debris report</title>"
+             f"<style>{STYLE}</style></head><body>"]  # fmt: skip
+    total_mass = sum(r["mass_kg"] for r in rows)
+    parts.append("<h1>Wind-borne debris on the jobsite</h1>")
+    parts.append(f"<p class='sub'>{len(rows)} loose objects found, {total_mass:,.0f} kg in all. "
+                 f"Risk model: {html.escape(str(meta.get('risk_model', 'paper')))}.</p>")  # fmt: skip
+    if ranked:
+        first = ranked[0]
+        parts.append(
+            "<div class='box'><b>Secure first:</b> "
+            f"{html.escape(classes.by_name(first['class']).label)} #{first['id']} "
+            f"at ({first['x']:.1f}, {first['y']:.1f}) m, "
+            f"{first['mass_kg']:,.0f} kg, airborne from category {int(first['flies_from_cat']) or '5+'} "
+            f"({float(first['u_flight_mps']):.0f} m/s).</div>"
+        )
+    overview = next((p for p in (workdir / "renders" / "oblique_class.png", workdir / "renders" / "top_class.png")
+                     if p.is_file()), None)  # fmt: skip
+    if overview is not None:
+        parts.append(f"<figure><img src='{_embed_png(overview)}' alt='site overview'>"
+                     "<figcaption>The site, debris coloured by class.</figcaption></figure>")  # fmt: skip
+
+    parts.append("<h2 class='first'>What to secure or remove, in order</h2>")
+    parts.append("<p>Ranked by the lowest hurricane category at which the object becomes airborne, then by its "
+                 "kinetic energy at category 3. Tie down, weigh down, bring inside or remove.</p>")  # fmt: skip
+    parts.append("<table><tr><th>rank</th><th>id</th><th class='l'>what</th><th class='l'>where (local m)</th>"
+                 "<th class='l'>lat, lon</th><th>mass kg</th><th>volume m&sup3;</th><th>flies from</th>"
+                 + "".join(f"<th>KE {k[3:8].replace('cat', 'cat ')}</th>" for k in keys) + "</tr>")  # fmt: skip
+    for rank, r in enumerate(ranked, start=1):
+        flies = int(r["flies_from_cat"])
+        css = "urgent" if flies in (1, 2) else ("high" if flies == 3 else "")
+        label = html.escape(classes.by_name(r["class"]).label)
+        parts.append(
+            f"<tr class='{css}'><td>{rank}</td><td>{r['id']}</td><td class='l'>{label}</td>"
+            f"<td class='l'>{r['x']:.1f}, {r['y']:.1f}</td>"
+            f"<td class='l'>{_lat_lon(geo, r['x'], r['y'], r['z'])}</td>"
+            f"<td>{r['mass_kg']:,.0f}</td><td>{r['volume_m3']:.3f} &plusmn; {r['volume_err_m3']:.3f}</td>"
+            f"<td>{'cat ' + str(flies) if flies else 'above cat 5'} ({float(r['u_flight_mps']):.0f} m/s)</td>"
+            + "".join(f"<td>{_energy_text(float(r[k]))}</td>" for k in keys) + "</tr>"
+        )
+    parts.append("</table>")
+
+    parts.append("<h2>Totals per class</h2><table><tr><th class='l'>class</th><th>objects</th><th>volume m&sup3;</th>"
+                 "<th>mass kg</th></tr>")  # fmt: skip
+    for debris in classes.debris:
+        of = [r for r in rows if r["class"] == debris.name]
+        if of:
+            volume, mass = sum(r["volume_m3"] for r in of), sum(r["mass_kg"] for r in of)
+            parts.append(f"<tr><td class='l'>{html.escape(debris.label)}</td><td>{len(of)}</td>"
+                         f"<td>{volume:.2f}</td><td>{mass:,.0f}</td></tr>")  # fmt: skip
+    parts.append("</table>")
+    if rows and keys:
+        parts.append(f"<figure><img src='{_category_plot(rows, classes, keys)}' alt='energy by category'></figure>")
+
+    heatmaps = sorted(workdir.glob("heatmap_cat*.png"))
+    if heatmaps:
+        parts.append("<h2>Heatmaps per hurricane category</h2><p>Kinetic energy each location's debris "
+                     "would carry if wind-borne, on one logarithmic scale for all categories.</p>")
+        parts.append("<div class='grid'>")
+        for path in heatmaps:
+            parts.append(f"<figure><img src='{_embed_png(path)}' alt='{path.stem}'><figcaption>{path.stem}"
+                         "</figcaption></figure>")  # fmt: skip
+        parts.append("</div>")
+
+    parts.append("<h2>Method and limits</h2><ul>"
+                 "<li>Volume: the 2.5D envelope over the registered ground (V = GS&sup2; &times; sum of heights), "
+                 f"grid {meta.get('grid_size_m', 0.05)} m; &plusmn; is one standard deviation from the outline, the "
+                 "ground fit, surface noise and the share of cells the cameras did not see.</li>"
+                 "<li>Mass: bulk density per envelope volume from the class table; a stack or bundle counts whole.</li>"
+                 "<li>Energy (paper model): KE = &frac12; m U&sup2; at the category's lower-bound 1-minute wind; it "
+                 "is an upper bound: it assumes the whole object flies at the full wind speed. The flight model "
+                 "(debris-twin risk --model flight) counts one sheet or pipe at its missile speed, only once it "
+                 "can lift.</li>"
+                 "<li>What the camera could not see is not in the twin: debris under other objects, inside "
+                 "buildings or under trees is missed. Objects of one class that touch are counted as one.</li>"
+                 "<li>Flight speeds assume nothing holds the object but its weight; ties and ballast raise them.</li>"
+                 "</ul>")  # fmt: skip
+    parts.append("<h2>Provenance</h2><table>")
+    provenance = {"work dir": str(workdir), "ground slope (deg)": meta.get("ground_slope_deg"), "objects": len(rows)}
+    provenance.update({k: v for k, v in run_info.items() if not isinstance(v, (dict, list))})
+    if geo is not None:
+        provenance["geographic origin"] = geo.to_json()
+    for key, value in provenance.items():
+        if value is not None:
+            parts.append(f"<tr><td class='l'>{html.escape(str(key))}</td>"
+                         f"<td class='l'>{html.escape(str(value))}</td></tr>")  # fmt: skip
+    parts.append("</table></body></html>")
+    with atomic_write(out, "w") as handle:
+        handle.write("\n".join(parts))
+    return out
