@@ -159,7 +159,7 @@ def write_report(workdir: str | os.PathLike[str], out: str | os.PathLike[str] | 
                  "kinetic energy at category 3. Tie down, weigh down, bring inside or remove.</p>")  # fmt: skip
     parts.append("<table><tr><th>rank</th><th>id</th><th class='l'>what</th><th class='l'>where (local m)</th>"
                  "<th class='l'>lat, lon</th><th>mass kg</th><th>volume m&sup3;</th><th>flies from</th>"
-                 + "".join(f"<th>KE {k[3:8].replace('cat', 'cat ')}</th>" for k in keys) + "</tr>")  # fmt: skip
+                 + "".join(f"<th>KE {k[3:-2].replace('cat', 'cat ')}</th>" for k in keys) + "</tr>")  # fmt: skip
     for rank, r in enumerate(ranked, start=1):
         flies = int(r["flies_from_cat"])
         css = "urgent" if flies in (1, 2) else ("high" if flies == 3 else "")
