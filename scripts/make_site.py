@@ -1,0 +1,86 @@
+"""Build and render a synthetic jobsite from a scene spec, headless.
+
+    python scripts/make_site.py SPEC.toml -o SITEDIR [--limit N] [--overwrite] [--quiet]
+    blender -b -P scripts/make_site.py -- SPEC.toml -o SITEDIR [...]
+
+Writes SITEDIR/images/NNNN.jpg (GPS and focal-length EXIF), geo.txt, truth/ (labels, instances,
+depth, COLMAP cameras, objects.json, cloud.ply, site.json) and scene.blend. An interrupted run
+started again with the same spec resumes at the first view not on disk. A bad spec stops with one
+line naming the file and the key, exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent  # the extension's root (manifest + __init__.py)
+PACKAGE = "debris_twin_extension"  # import name of the extension loaded from ROOT (as render_heatmaps.py)
+PROG = "make_site"
+
+
+def load_extension() -> object:
+    """Import the extension package from ROOT, so its relative imports (..core) resolve.
+
+    Inside Blender's own Python the extension's pure-Python wheels (plyfile) are not installed
+    unless the extension is: a wheel is a zip archive, so it is put on sys.path as it is.
+    """
+    try:
+        import plyfile  # noqa: F401
+    except ImportError:
+        sys.path.extend(str(p) for p in sorted((ROOT / "wheels").glob("*.whl")))
+    if PACKAGE not in sys.modules:
+        spec = importlib.util.spec_from_file_location(
+            PACKAGE, ROOT / "__init__.py", submodule_search_locations=[str(ROOT)]
+        )
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[PACKAGE] = module
+        spec.loader.exec_module(module)
+    return sys.modules[PACKAGE]
+
+
+def script_args(argv: Sequence[str]) -> list[str]:
+    """Blender passes its own arguments first; the script's come after '--'."""
+    argv = list(argv)
+    return argv[argv.index("--") + 1 :] if "--" in argv else argv[1:]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
+    p.add_argument("spec", type=Path, help="scene spec (TOML), e.g. scenes/demo.toml")
+    p.add_argument("-o", "--output", type=Path, required=True, help="SITEDIR to write (resumed if it exists)")
+    p.add_argument("--limit", type=int, help="render at most N more views, then stop (resume later)")
+    p.add_argument("--overwrite", action="store_true", help="replace a SITEDIR made from another spec")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(script_args(sys.argv if argv is None else argv))
+    load_extension()
+    errors = importlib.import_module(f"{PACKAGE}.core.errors")
+    pipeline = importlib.import_module(f"{PACKAGE}.addon.site.pipeline")
+    try:
+        record = pipeline.make_site(args.spec, args.output, overwrite=args.overwrite, limit=args.limit,
+                                    progress=not args.quiet)  # fmt: skip
+    except errors.DebrisTwinError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    timing = record["timing"]
+    state = "complete" if record["complete"] else "partial: run again to resume"
+    per_image = timing["seconds_per_image"]
+    rate = f", {per_image:.1f} s per image" if per_image else ""
+    print(f"{PROG}: {args.output}: {record['images']} views ({state}); rendered {timing['rendered_now']} now"
+          f"{rate}; total {timing['total_s']:.0f} s")  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    code = main()
+    if code:
+        # Inside Blender, sys.exit from a -P script ends Blender with that code, as a CLI should.
+        sys.exit(code)
