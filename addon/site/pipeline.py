@@ -197,15 +197,33 @@ def render_views(
 
 
 def merge_cloud(site: Site, sitedir: Path) -> PointCloud | None:
-    """truth/cloud.ply from the per-view samples, once every view is done."""
+    """truth/cloud.ply from the per-view samples, once every view is done.
+
+    A view rendered by an earlier, completed run has no sample file any more: its points are taken
+    from the cloud.ply that run wrote (the `view` field says which points are whose).
+    """
+    from ...core.plyio import read_ply
+
+    old_path = sitedir / "truth" / "cloud.ply"
+    old = read_ply(old_path).points if old_path.is_file() else None
+    old_order = np.argsort(old["view"], kind="stable") if old is not None else None
     parts = []
     for view, shot in enumerate(site.shots):
         path = _paths(sitedir, shot.name)["cloud"]
-        if not path.is_file():
+        if path.is_file():
+            with np.load(path) as data:
+                keep = data["instance"] > 0
+                parts.append((data["xyz"][keep], data["instance"][keep], data["rgb"][keep], view))
+            continue
+        if old is None:
             return None
-        with np.load(path) as data:
-            keep = data["instance"] > 0
-            parts.append((data["xyz"][keep], data["instance"][keep], data["rgb"][keep], view))
+        sorted_views = old["view"][old_order]
+        rows = old_order[np.searchsorted(sorted_views, view, "left") : np.searchsorted(sorted_views, view, "right")]
+        if rows.size == 0:
+            return None
+        p = old[rows]
+        parts.append((np.column_stack([p["x"], p["y"], p["z"]]), p["instance"].astype(np.int32),
+                      np.column_stack([p["red"], p["green"], p["blue"]]), view))  # fmt: skip
     xyz = np.concatenate([p[0] for p in parts])
     inst = np.concatenate([p[1] for p in parts])
     rgb = np.concatenate([p[2] for p in parts])
