@@ -2,9 +2,10 @@
 
 Positions are local east-north-up metres about a geographic origin (WGS84 lat, lon, ellipsoidal
 height taken as the altitude), converted exactly through ECEF, so a point 100 m east of the origin
-reads back 100 m east to well under a millimetre. EXIF is written with Pillow's Exif API (GPS and
-Exif IFDs) and inserted into an existing JPEG as an APP1 segment, so the pixels are never encoded
-twice. Focal length goes in three forms, as cameras write it: FocalLength in mm, the 35 mm
+reads back 100 m east to well under a millimetre. EXIF (IFD0, Exif and GPS IFDs) is written with the
+standard library alone, so it also runs in Blender's own Python (which has no Pillow), and is
+inserted into the renderer's JPEG as an APP1 segment, so the pixels are never encoded twice;
+Pillow reads it back. Focal length goes in three forms, as cameras write it: FocalLength in mm, the 35 mm
 equivalent (what COLMAP and ODM read first) and the focal-plane resolution (pixels per mm on the
 sensor), from which readers get the exact focal length in pixels.
 """
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import math
 import os
+import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime
@@ -96,9 +98,8 @@ class PhotoMeta:
     time: datetime | None = None
 
 
-def _dms(value: float) -> tuple:
-    from PIL.TiffImagePlugin import IFDRational
-
+def _dms(value: float) -> list[tuple[int, int]]:
+    """Degrees, minutes and seconds as EXIF rationals; seconds to a millionth (3e-8 m)."""
     value = abs(value)
     degrees = int(value)
     minutes_full = (value - degrees) * 60.0
@@ -110,41 +111,93 @@ def _dms(value: float) -> tuple:
     if minutes >= 60:
         minutes -= 60
         degrees += 1
-    return (IFDRational(degrees, 1), IFDRational(minutes, 1), IFDRational(micro_seconds, 1_000_000))
+    return [(degrees, 1), (minutes, 1), (micro_seconds, 1_000_000)]
+
+
+# TIFF field types: BYTE, ASCII, SHORT, LONG, RATIONAL, UNDEFINED.
+_BYTE, _ASCII, _SHORT, _LONG, _RATIONAL, _UNDEFINED = 1, 2, 3, 4, 5, 7
+
+
+def _tiff(ifds: list[list[tuple[int, int, object]]], links: dict[tuple[int, int], int]) -> bytes:
+    """Little-endian TIFF with the given IFDs (entries: tag, type, value); links[(ifd, tag)] = target ifd.
+
+    Written by hand with struct, so it needs nothing beyond the standard library: it runs inside
+    Blender's own Python too, which has no Pillow.
+    """
+
+    def payload(kind: int, value: object) -> tuple[int, bytes]:
+        if kind == _ASCII:
+            raw = str(value).encode("ascii", "replace") + b"\0"
+            return len(raw), raw
+        if kind in (_BYTE, _UNDEFINED):
+            return len(value), bytes(value)  # type: ignore[arg-type]
+        values = value if isinstance(value, list) else [value]
+        if kind == _SHORT:
+            return len(values), struct.pack(f"<{len(values)}H", *values)
+        if kind == _LONG:
+            return len(values), struct.pack(f"<{len(values)}I", *values)
+        flat = [int(x) for pair in values for x in pair]  # type: ignore[union-attr]
+        return len(values), struct.pack(f"<{len(flat)}I", *flat)
+
+    sizes = [2 + 12 * len(entries) + 4 for entries in ifds]
+    encoded = [[payload(kind, value) for _, kind, value in entries] for entries in ifds]
+    # Layout: header, then each IFD followed by its out-of-line data (word aligned).
+    starts, pos = [], 8
+    for size, enc in zip(sizes, encoded, strict=True):
+        starts.append(pos)
+        pos += size + sum(len(raw) + (len(raw) & 1) for _, raw in enc if len(raw) > 4)
+    out = bytearray(b"II*\0" + struct.pack("<I", 8))
+    for index, (entries, enc) in enumerate(zip(ifds, encoded, strict=True)):
+        data_pos = starts[index] + sizes[index]
+        table = bytearray(struct.pack("<H", len(entries)))
+        extra = bytearray()
+        for (tag, kind, _), (count, raw) in sorted(zip(entries, enc, strict=True), key=lambda e: e[0][0]):
+            if (index, tag) in links:
+                raw = struct.pack("<I", starts[links[(index, tag)]])
+            if len(raw) <= 4:
+                table += struct.pack("<HHI", tag, kind, count) + raw.ljust(4, b"\0")
+            else:
+                table += struct.pack("<HHII", tag, kind, count, data_pos + len(extra))
+                extra += raw + (b"\0" if len(raw) & 1 else b"")
+        table += struct.pack("<I", 0)
+        out += table + extra
+    return bytes(out)
 
 
 def exif_bytes(meta: PhotoMeta) -> bytes:
     """The EXIF block (b'Exif\\0\\0' + TIFF) of one photo: GPS, focal length, size, camera, time."""
-    from PIL import Image
-    from PIL.TiffImagePlugin import IFDRational
-
-    exif = Image.Exif()
-    exif[_TAG_MAKE] = meta.make
-    exif[_TAG_MODEL] = meta.model
-    exif[_TAG_SOFTWARE] = "debris-twin make_site"
     stamp = (meta.time or datetime(2024, 8, 1, 12, 0, 0)).strftime("%Y:%m:%d %H:%M:%S")
-    exif[_TAG_DATETIME] = stamp
-    ex = exif.get_ifd(EXIF_IFD)
-    ex[_TAG_DATETIME_ORIGINAL] = stamp
-    ex[_TAG_FOCAL] = IFDRational(round(meta.focal_mm * 1000), 1000)
-    # 35 mm equivalent: the same angle of view across a 36 mm wide frame.
-    ex[_TAG_FOCAL35] = max(1, round(meta.focal_mm * 36.0 / meta.sensor_width_mm))
-    pixels_per_mm = IFDRational(round(meta.width * 1_000_000), round(meta.sensor_width_mm * 1_000_000))
-    ex[_TAG_FPX] = pixels_per_mm
-    ex[_TAG_FPY] = pixels_per_mm  # square pixels
-    ex[_TAG_FPUNIT] = _FPUNIT_MM
-    ex[_TAG_PIXX] = int(meta.width)
-    ex[_TAG_PIXY] = int(meta.height)
-    gps = exif.get_ifd(GPS_IFD)
-    gps[0] = b"\x02\x03\x00\x00"
-    gps[1] = "N" if meta.lat >= 0 else "S"
-    gps[2] = _dms(meta.lat)
-    gps[3] = "E" if meta.lon >= 0 else "W"
-    gps[4] = _dms(meta.lon)
-    gps[5] = b"\x00" if meta.alt >= 0 else b"\x01"
-    gps[6] = IFDRational(round(abs(meta.alt) * 1000), 1000)
-    gps[18] = "WGS-84"
-    return exif.tobytes()
+    micro_mm = round(meta.sensor_width_mm * 1_000_000)
+    ifd0 = [
+        (_TAG_MAKE, _ASCII, meta.make),
+        (_TAG_MODEL, _ASCII, meta.model),
+        (_TAG_SOFTWARE, _ASCII, "debris-twin make_site"),
+        (_TAG_DATETIME, _ASCII, stamp),
+        (EXIF_IFD, _LONG, 0),
+        (GPS_IFD, _LONG, 0),
+    ]
+    exif_ifd = [
+        (_TAG_DATETIME_ORIGINAL, _ASCII, stamp),
+        (_TAG_FOCAL, _RATIONAL, [(round(meta.focal_mm * 1000), 1000)]),
+        # 35 mm equivalent: the same angle of view across a 36 mm wide frame.
+        (_TAG_FOCAL35, _SHORT, max(1, round(meta.focal_mm * 36.0 / meta.sensor_width_mm))),
+        (_TAG_FPX, _RATIONAL, [(round(meta.width * 1_000_000), micro_mm)]),  # pixels per mm
+        (_TAG_FPY, _RATIONAL, [(round(meta.width * 1_000_000), micro_mm)]),  # square pixels
+        (_TAG_FPUNIT, _SHORT, _FPUNIT_MM),
+        (_TAG_PIXX, _LONG, int(meta.width)),
+        (_TAG_PIXY, _LONG, int(meta.height)),
+    ]
+    gps = [
+        (0, _BYTE, b"\x02\x03\x00\x00"),
+        (1, _ASCII, "N" if meta.lat >= 0 else "S"),
+        (2, _RATIONAL, _dms(meta.lat)),
+        (3, _ASCII, "E" if meta.lon >= 0 else "W"),
+        (4, _RATIONAL, _dms(meta.lon)),
+        (5, _BYTE, b"\x00" if meta.alt >= 0 else b"\x01"),
+        (6, _RATIONAL, [(round(abs(meta.alt) * 1000), 1000)]),
+        (18, _ASCII, "WGS-84"),
+    ]
+    return b"Exif\x00\x00" + _tiff([ifd0, exif_ifd, gps], {(0, EXIF_IFD): 1, (0, GPS_IFD): 2})
 
 
 def insert_exif(jpeg: bytes, exif: bytes) -> bytes:
