@@ -96,7 +96,7 @@ def build_scene(site: Site, scene: bpy.types.Scene) -> bpy.types.Object:
     sun.rotation_euler = towards_sun.to_track_quat("Z", "Y").to_euler()
 
     world = bpy.data.worlds.new("site_sky")
-    if hasattr(world, "use_nodes") and not world.node_tree:
+    if world.node_tree is None:  # Blender before 5.0 makes worlds without nodes
         world.use_nodes = True
     background = next(n for n in world.node_tree.nodes if n.bl_idname == "ShaderNodeBackground")
     background.inputs["Color"].default_value = (*light.sky_color, 1.0)

@@ -205,7 +205,7 @@ def get(name: str) -> bpy.types.Material:
         return material
     material = bpy.data.materials.new(key)
     material[_CACHE_TAG] = True
-    if hasattr(material, "use_nodes") and not material.node_tree:
+    if material.node_tree is None:  # Blender before 5.0 makes materials without nodes
         material.use_nodes = True
     PRESETS[name](_Graph(material))
     return material

@@ -98,7 +98,8 @@ def render_view(scene: bpy.types.Scene, workdir: Path, stem: str, quality: int) 
     jpg_path = workdir / f"{stem}.jpg"
     _exr_settings(scene)
     scene.render.filepath = str(exr_path)
-    bpy.ops.render.render(write_still=True)
+    # Named, so the add-on's operator renders the site's scene, not whichever one the window shows.
+    bpy.ops.render.render(write_still=True, scene=scene.name)
     _jpeg_settings(scene, quality)
     bpy.data.images["Render Result"].save_render(str(jpg_path), scene=scene)
     parts = exr.read_parts(exr_path)
