@@ -206,3 +206,35 @@ def test_exr_zip_predictor_round_trip():
     d[1:] = (t[1:] - t[:-1] + 128) % 256
     coded = zlib.compress(d.astype(np.uint8).tobytes())
     np.testing.assert_array_equal(exr._unzip(coded, 1000), raw)
+
+
+def test_shipped_demo_is_complete_and_its_gps_carries_the_recorded_noise():
+    import json
+
+    from PIL import Image
+
+    from debris_twin import cameras, exif, plyio
+
+    demo = SCENES / "demo"
+    spec = load_spec(SCENES / "demo.toml")
+    record = json.loads((demo / "truth" / "site.json").read_text())
+    assert record["complete"] and record["spec_digest"] == spec.digest()
+    views = cameras.read_model(demo / "truth" / "cameras")
+    assert len(views) == spec.flight.images == 30
+    o = spec.origin
+    errors = []
+    for view, shot in zip(views, record["shots"], strict=True):
+        assert view.name == shot["name"]
+        meta = exif.read_exif(demo / "images" / view.name)
+        enu = exif.wgs84_to_enu([[meta.lat, meta.lon, meta.alt]], o.lat, o.lon, o.alt)[0]
+        np.testing.assert_allclose(enu - view.center, shot["gps_error_m"], atol=0.005)
+        errors.append(shot["gps_error_m"])
+        label = np.asarray(Image.open(demo / "truth" / "labels" / f"{view.stem}.png"))
+        assert label.shape == spec.camera.resolution[::-1]
+    # The noise has the spec's size (30 draws: loose bounds).
+    horizontal = np.array(errors)[:, :2]
+    assert 0.3 < horizontal.std() < 0.75
+    cloud = plyio.read_ply(demo / "truth" / "cloud.ply")
+    assert set(np.unique(cloud.points["class"]).tolist()) == {0, 1, 2, 3, 4, 5}
+    total = sum(p.stat().st_size for p in demo.rglob("*") if p.is_file())
+    assert total < 15 * 2**20
