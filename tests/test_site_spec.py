@@ -238,3 +238,16 @@ def test_shipped_demo_is_complete_and_its_gps_carries_the_recorded_noise():
     assert set(np.unique(cloud.points["class"]).tolist()) == {0, 1, 2, 3, 4, 5}
     total = sum(p.stat().st_size for p in demo.rglob("*") if p.is_file())
     assert total < 15 * 2**20
+
+
+def test_a_flight_line_shrunk_to_one_point_keeps_its_heading():
+    # A high flight over a narrow site: the sidelap gives a line whose two ends coincide.
+    layout, _ = _modules()
+    data = tiny_data()
+    data["site"]["size_m"] = [24.0, 8.0]
+    data["flight"].update(altitude_m=29.7, heading_deg=0.0, images=16)
+    data["flight"]["oblique"] = {"passes": 0}
+    site = layout.build_site(parse_spec(data))
+    assert len(site.shots) == 16
+    for shot in site.shots:
+        assert np.allclose(shot.R @ shot.R.T, np.eye(3), atol=1e-9)

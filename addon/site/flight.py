@@ -138,7 +138,10 @@ def plan(spec: SiteSpec, ground_z: float) -> list[Shot]:
     z = ground_z + alt
     for line_no, (kind, look, tl, a, b, n) in enumerate(all_lines):
         fractions = np.linspace(0.0, 1.0, n) if n > 1 else np.array([0.5])
-        travel = (b - a) / max(np.hypot(*(b - a)), 1e-9)
+        length = float(np.hypot(*(b - a)))
+        # A line can shrink to one point when the footprint spans the site; it still has a heading.
+        heading = math.radians(fl.heading_deg)
+        travel = (b - a) / length if length > 1e-6 else np.array([math.cos(heading), math.sin(heading)])
         for s in fractions:
             xy = a + (b - a) * s
             centre = np.array([xy[0], xy[1], z]) + rng.normal(0.0, fl.position_jitter_m, 3)
