@@ -1,0 +1,111 @@
+"""Render the synthetic sites the segmenter is trained and validated on.
+
+    python scripts/make_training_sites.py -o WORK [--train 10] [--val 3] [--images 16] [--resolution 640x480]
+
+Each site is scenes/demo.toml with its seed and the things a model must not learn by heart drawn
+at random: slope, relief, flying height, oblique passes, the number of objects of each class, the
+sun, JPEG quality. Training and held-out sites come from disjoint seeds. Specs go to WORK/specs/,
+sites to WORK/train/NN and WORK/val/NN; rerunning resumes unfinished sites.
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _toml_value(value: object) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(value)
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{ " + ", ".join(f"{k} = {_toml_value(v)}" for k, v in value.items()) + " }"
+    raise TypeError(f"cannot write {type(value).__name__} to TOML")
+
+
+def dump_toml(data: dict, prefix: str = "") -> str:
+    """TOML for nested tables of scalars and lists; `origin` stays an inline table, as in the specs."""
+
+    def is_table(key: str, value: object) -> bool:
+        return isinstance(value, dict) and key != "origin"
+
+    out = "".join(f"{k} = {_toml_value(v)}\n" for k, v in data.items() if not is_table(k, v))
+    for key, value in data.items():
+        if is_table(key, value):
+            name = f"{prefix}.{key}" if prefix else key
+            out += f"\n[{name}]\n" + dump_toml(value, name)
+    return out
+
+
+def site_spec(seed: int, images: int, resolution: tuple[int, int]) -> dict:
+    rng = np.random.default_rng(seed)
+    spec = tomllib.loads((REPO / "scenes" / "demo.toml").read_text())
+    spec["name"] = f"train-{seed}"
+    spec["seed"] = seed
+    spec["site"]["size_m"] = [float(rng.uniform(24, 36)), float(rng.uniform(20, 30))]
+    g = spec["ground"]
+    g["slope_deg"] = float(rng.uniform(0, 8))
+    g["azimuth_deg"] = float(rng.uniform(0, 360))
+    g["relief_m"] = float(rng.uniform(0.02, 0.3))
+    g["gravel"] = float(rng.uniform(0.1, 0.6))
+    g["grass"] = float(rng.uniform(0.0, 0.4))
+    d = spec["debris"]
+    d["plywood"]["count"] = int(rng.integers(2, 6))
+    d["metal_girder"]["count"] = int(rng.integers(2, 5))
+    d["pvc_pipe"]["singles"] = int(rng.integers(1, 4))
+    d["pvc_pipe"]["bundles"] = int(rng.integers(0, 3))
+    d["metal_pipe"]["singles"] = int(rng.integers(1, 4))
+    d["metal_pipe"]["bundles"] = int(rng.integers(0, 3))
+    d["portable_toilet"]["count"] = int(rng.integers(1, 4))
+    c = spec["clutter"]
+    for key in ("building_frames", "containers", "vehicles", "fences", "soil_piles"):
+        c[key] = int(rng.integers(0, 3))
+    f = spec["flight"]
+    f["altitude_m"] = float(rng.uniform(12, 30))
+    f["images"] = images
+    f["heading_deg"] = float(rng.choice([0.0, 90.0, float(rng.uniform(0, 180))]))
+    f["oblique"]["passes"] = int(rng.integers(0, 3))
+    f["oblique"]["tilt_deg"] = float(rng.uniform(20, 35))
+    spec["camera"]["resolution"] = list(resolution)
+    r = spec["render"]
+    r["jpeg_quality"] = int(rng.integers(70, 95))
+    low = float(rng.uniform(25, 60))
+    r["sun_elevation_deg"] = [low, min(low + 20, 80)]
+    spec["output"]["depth"] = False
+    return spec
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("-o", "--out", type=Path, required=True)
+    parser.add_argument("--train", type=int, default=10)
+    parser.add_argument("--val", type=int, default=3)
+    parser.add_argument("--images", type=int, default=16)
+    parser.add_argument("--resolution", default="640x480")
+    args = parser.parse_args()
+    width, height = (int(v) for v in args.resolution.lower().split("x"))
+    (args.out / "specs").mkdir(parents=True, exist_ok=True)
+    jobs = [("train", 1000 + k) for k in range(args.train)] + [("val", 5000 + k) for k in range(args.val)]
+    for split, seed in jobs:
+        spec_path = args.out / "specs" / f"{split}_{seed}.toml"
+        spec_path.write_text(dump_toml(site_spec(seed, args.images, (width, height))))
+        site = args.out / split / str(seed)
+        print(f"{split} site {seed} -> {site}", flush=True)
+        subprocess.run([sys.executable, str(REPO / "scripts" / "make_site.py"), str(spec_path), "-o", str(site),
+                        "--quiet"], check=True)  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
