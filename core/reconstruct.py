@@ -1,0 +1,839 @@
+"""Drone images to a metric, georeferenced, dense point cloud (the digital twin's geometry).
+
+Stages, each written atomically into WORKDIR and skipped on a rerun when its inputs (image
+checksums, options, the stage before) are unchanged, so an interrupted run resumes where it stopped:
+
+    features   SIFT with pycolmap                       WORKDIR/database.db
+    matches    exhaustive, spatial (GPS) or sequential   WORKDIR/database.db
+    mapping    incremental or global SfM                 WORKDIR/sfm/          (model frame)
+    georef     similarity to local ENU metres            WORKDIR/sparse/       (+ geo_origin.json)
+    undistort  pinhole images at the dense size          WORKDIR/dense/images, dense/sparse
+    stereo     depth and normal maps (CPU plane sweep,   WORKDIR/dense/stereo/{depth,normal}_maps/
+               or COLMAP's CUDA PatchMatch)              WORKDIR/dense/depth_maps -> stereo/depth_maps
+    fusion     pycolmap.stereo_fusion                    WORKDIR/dense/fused.ply
+
+WORKDIR/reconstruction.json is rewritten after every stage with the options, versions, per-stage
+time and peak memory, the registered images and the rejected ones with why.
+
+SfM settings for aerial sets (measured on Brighton Beach, 18 images of 1600 x 900, 2 cores):
+SIFT without the upsampled octave (`first_octave = 0`) and at most 4,096 features per image gives
+the same 18/18 registration as the defaults at about a fifth of the extraction and matching time
+(11 s and 8 s against 58 s and 35 s); drone images are sharp and the upsampled octave only adds
+small, unstable features. One shared RADIAL camera (k1, k2) per camera model: a drone flies one
+camera, and sharing the intrinsics over all images is what makes a small set calibrate itself.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from .atomic import atomic_write
+from .errors import InputError
+from .georef import (
+    GcpObservation,
+    LocalFrame,
+    Similarity,
+    is_collinear,
+    ransac_similarity,
+    read_gcp_file,
+    read_geo_txt,
+    triangulate_rays,
+    umeyama,
+)
+from .images import ImageInfo, Rejected, camera_groups, scan_images
+from .mvs import MvsOptions
+from .plyio import GeoOrigin, PointCloud, make_points, write_ply
+
+MATCHERS = ("auto", "exhaustive", "spatial", "sequential")
+MAPPERS = ("incremental", "global")
+DENSE_MODES = ("auto", "cpu", "cuda", "off")
+EXHAUSTIVE_UP_TO = 60  # images; beyond, pairs grow quadratically and GPS neighbours are enough
+MIN_IMAGES = 3
+
+
+@dataclass(frozen=True)
+class ReconstructOptions:
+    max_image_size: int = 1600  # SfM: SIFT runs on images no larger than this (longest side, px)
+    max_features: int = 4096
+    camera_model: str = "RADIAL"
+    refine_focal: bool | None = None  # None: only when EXIF gives no focal length (see focal_prior)
+    matcher: str = "auto"
+    mapper: str = "incremental"
+    dense: str = "auto"
+    dense_size: int | None = None  # longest side of the dense images; None: from the ground sample distance
+    target_grid: float = 0.05  # m; the dense GSD aims at half of it (so every grid cell gets several points)
+    geo: str | None = None  # ODM geo.txt; overrides EXIF GPS
+    gcp: str | None = None  # ODM gcp_list.txt; overrides GPS for the alignment
+    scale_from: tuple[float, ...] | None = None  # x1 y1 z1 x2 y2 z2 distance, in the unscaled output frame
+    gps_threshold: float = 5.0  # m: RANSAC inlier distance between camera centre and GPS position
+    gcp_threshold: float = 1.0  # m: same for control points
+    allow_mixed_cameras: bool = False
+    fusion_min_pixels: int = 3
+    fusion_max_reproj_error: float = 2.0
+    fusion_max_depth_error: float = 0.01
+    fusion_max_normal_error: float = 30.0
+    seed: int = 0
+    mvs: MvsOptions = field(default_factory=MvsOptions)
+
+    def validate(self) -> None:
+        if self.matcher not in MATCHERS:
+            raise InputError(f"matcher must be one of {', '.join(MATCHERS)}, got {self.matcher!r}")
+        if self.mapper not in MAPPERS:
+            raise InputError(f"mapper must be one of {', '.join(MAPPERS)}, got {self.mapper!r}")
+        if self.dense not in DENSE_MODES:
+            raise InputError(f"dense must be one of {', '.join(DENSE_MODES)}, got {self.dense!r}")
+        if self.max_image_size < 200:
+            raise InputError(f"max image size must be at least 200 px, got {self.max_image_size}")
+        if self.dense_size is not None and self.dense_size < 100:
+            raise InputError(f"dense size must be at least 100 px, got {self.dense_size}")
+        if self.scale_from is not None:
+            check_scale_from(self.scale_from)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["mvs"] = self.mvs.to_dict()
+        return d
+
+
+def check_scale_from(values: tuple[float, ...]) -> float:
+    """The model distance between the two points; InputError if the 7 numbers cannot give a scale."""
+    if len(values) != 7 or not np.all(np.isfinite(values)):
+        raise InputError("--scale-from takes 7 finite numbers: x1 y1 z1 x2 y2 z2 distance_m")
+    d_model = float(np.linalg.norm(np.subtract(values[3:6], values[0:3])))
+    if d_model <= 0 or values[6] <= 0:
+        raise InputError("--scale-from: the two points must differ and the distance must be positive")
+    return d_model
+
+
+# --- Bookkeeping: stage keys, timings, memory ----------------------------------------------------
+
+
+def _hash(obj: object) -> str:
+    return hashlib.sha1(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def file_sha1(path: str | os.PathLike[str] | None) -> str | None:
+    if path is None:
+        return None
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"{p}: no such file")
+    return hashlib.sha1(p.read_bytes()).hexdigest()
+
+
+class PeakMemory:
+    """Peak resident memory of this process while a block runs (sampled; Linux /proc, else ru_maxrss)."""
+
+    def __init__(self, interval: float = 0.05) -> None:
+        self.interval = interval
+        self.peak = 0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    @staticmethod
+    def rss() -> int:
+        try:
+            with open("/proc/self/statm") as handle:
+                return int(handle.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+        except (OSError, ValueError, IndexError):
+            import resource
+
+            return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.interval):
+            self.peak = max(self.peak, self.rss())
+
+    def __enter__(self) -> PeakMemory:
+        self.peak = self.rss()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+        self.peak = max(self.peak, self.rss())
+
+
+class Stages:
+    """Runs named stages once per set of inputs; a stage's stamp is written only after its outputs."""
+
+    def __init__(self, workdir: Path, report: dict, on_change: Callable[[], None]) -> None:
+        self.workdir = workdir
+        self.report = report
+        self.on_change = on_change
+        (workdir / ".stages").mkdir(parents=True, exist_ok=True)
+
+    def run(self, name: str, key: dict, outputs: list[Path], fn: Callable[[], dict]) -> tuple[str, dict]:
+        digest = _hash(key)
+        stamp_path = self.workdir / ".stages" / f"{name}.json"
+        if stamp_path.is_file() and all(p.exists() for p in outputs):
+            try:
+                stamp = json.loads(stamp_path.read_text())
+            except ValueError:
+                stamp = {}
+            if stamp.get("key") == digest:
+                self.report["stages"][name] = {**stamp.get("timing", {}), "skipped": True}
+                self.on_change()
+                return digest, stamp.get("result", {})
+        stamp_path.unlink(missing_ok=True)
+        start = time.perf_counter()
+        with PeakMemory() as mem:
+            result = fn()
+        timing = {"seconds": round(time.perf_counter() - start, 2), "peak_rss_mb": round(mem.peak / 2**20, 1)}
+        with atomic_write(stamp_path, "w") as handle:
+            json.dump({"key": digest, "timing": timing, "result": result}, handle, default=str)
+        self.report["stages"][name] = {**timing, "skipped": False}
+        self.on_change()
+        return digest, result
+
+
+def _replace_dir(tmp: Path, final: Path) -> None:
+    """Put a finished temporary folder in place of `final` (the old one goes only when the new one is complete)."""
+    old = final.with_name(f".{final.name}.old")
+    if old.exists():
+        shutil.rmtree(old)
+    if final.is_symlink() or final.is_file():
+        final.unlink()
+    elif final.exists():
+        final.rename(old)
+    tmp.rename(final)
+    if old.exists():
+        shutil.rmtree(old)
+
+
+def _fresh_dir(path: Path) -> Path:
+    if path.exists():
+        shutil.rmtree(path)
+    path.mkdir(parents=True)
+    return path
+
+
+def _quiet_pycolmap(verbose: bool) -> None:
+    import pycolmap
+
+    try:
+        pycolmap.logging.minloglevel = 0 if verbose else 2
+    except AttributeError:  # older bindings
+        pass
+
+
+# --- Stages ----------------------------------------------------------------------------------------
+
+
+def focal_prior(images: list[ImageInfo]) -> float | None:
+    """Focal length in pixels from EXIF's 35 mm equivalent (f35 / 36 mm x longest side, as OpenSfM does).
+
+    Why it matters: over flat ground seen straight down, focal length and flying height trade off
+    almost freely, and a self-calibrated focal length drifts. On Brighton Beach it went from 889 to
+    1,115 px, which put the ground 8 m too deep under GPS-placed cameras and would stretch every
+    height, so every volume, by about 20 %. Held at the EXIF value, the ground agrees with the
+    OpenDroneMap reference to a few decimetres.
+    """
+    values = {round(im.focal_35mm / 36.0 * max(im.width, im.height), 3) for im in images if im.focal_35mm}
+    if len(values) != 1 or any(not im.focal_35mm for im in images):
+        return None
+    return values.pop()
+
+
+def _camera_params(model: str, f: float, width: int, height: int) -> str:
+    extra = {"SIMPLE_PINHOLE": 0, "PINHOLE": 0, "SIMPLE_RADIAL": 1, "RADIAL": 2, "OPENCV": 4, "FULL_OPENCV": 8}
+    if model not in extra:
+        raise InputError(f"camera model {model} is not supported for SfM (use one of {', '.join(extra)})")
+    focal = [f] if model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL") else [f, f]
+    return ",".join(str(v) for v in [*focal, width / 2.0, height / 2.0] + [0.0] * extra[model])
+
+
+def _extract(db: Path, image_dir: Path, images: list[ImageInfo], options: ReconstructOptions,
+             positions: dict[str, tuple[float, float, float]], mixed: bool, focal: float | None) -> dict:  # fmt: skip
+    import pycolmap
+
+    tmp = db.with_name(db.name + ".tmp")
+    tmp.unlink(missing_ok=True)
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = options.camera_model
+    if focal is not None and not mixed:
+        reader.camera_params = _camera_params(options.camera_model, focal, images[0].width, images[0].height)
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.max_image_size = options.max_image_size
+    extraction.sift.max_num_features = options.max_features
+    extraction.sift.first_octave = 0
+    mode = pycolmap.CameraMode.AUTO if mixed else pycolmap.CameraMode.SINGLE
+    pycolmap.extract_features(tmp, image_dir, image_names=[im.name for im in images], camera_mode=mode,
+                              reader_options=reader, extraction_options=extraction,
+                              device=pycolmap.Device.cpu)  # fmt: skip
+    database = pycolmap.Database.open(str(tmp))
+    try:
+        # Priors from EXIF are written by the extractor; a geo.txt replaces them for the spatial matcher.
+        if positions:
+            database.clear_pose_priors()
+            for im in database.read_all_images():
+                if im.name in positions:
+                    prior = pycolmap.PosePrior(
+                        corr_data_id=pycolmap.data_t(
+                            sensor_id=pycolmap.sensor_t(type=pycolmap.SensorType.CAMERA, id=im.camera_id),
+                            id=im.image_id,
+                        ),
+                        position=np.asarray(positions[im.name], np.float64),
+                        coordinate_system=pycolmap.PosePriorCoordinateSystem.WGS84,
+                    )
+                    database.write_pose_prior(prior)
+        keypoints = {im.name: int(database.num_keypoints_for_image(im.image_id)) for im in database.read_all_images()}
+        n_priors = int(database.num_pose_priors())
+        n_cameras = int(database.num_cameras())
+    finally:
+        database.close()
+    os.replace(tmp, db)
+    return {"keypoints": keypoints, "pose_priors": n_priors, "cameras": n_cameras}
+
+
+def _resolve_matcher(options: ReconstructOptions, n_images: int, n_priors: int) -> str:
+    if options.matcher != "auto":
+        if options.matcher == "spatial" and n_priors < 3:
+            raise InputError("--matcher spatial needs GPS positions (EXIF or --geo) for at least 3 images")
+        return options.matcher
+    if n_images <= EXHAUSTIVE_UP_TO:
+        return "exhaustive"
+    if n_priors >= 0.8 * n_images:
+        return "spatial"
+    return "exhaustive"
+
+
+def _match(db: Path, matcher: str, n_images: int) -> dict:
+    import pycolmap
+
+    tmp = db.with_name(db.name + ".tmp")
+    shutil.copyfile(db, tmp)
+    matching = pycolmap.FeatureMatchingOptions()
+    device = pycolmap.Device.cpu
+    if matcher == "exhaustive":
+        pycolmap.match_exhaustive(tmp, matching_options=matching, device=device)
+    elif matcher == "spatial":
+        pairing = pycolmap.SpatialPairingOptions()
+        pairing.max_num_neighbors = int(min(max(n_images - 1, 1), 30))
+        pairing.max_distance = 150.0  # m; a survey's neighbours within one footprint or two
+        pycolmap.match_spatial(tmp, matching_options=matching, pairing_options=pairing, device=device)
+    else:
+        pairing = pycolmap.SequentialPairingOptions()
+        pairing.overlap = 15
+        pycolmap.match_sequential(tmp, matching_options=matching, pairing_options=pairing, device=device)
+    database = pycolmap.Database.open(str(tmp))
+    try:
+        names = {im.image_id: im.name for im in database.read_all_images()}
+        pair_ids, inliers = database.read_two_view_geometry_num_inliers()
+    finally:
+        database.close()
+    verified: dict[str, int] = dict.fromkeys(names.values(), 0)
+    n_pairs = 0
+    for pid, n in zip(pair_ids, inliers, strict=True):
+        if n >= 15:
+            a, b = pycolmap.pair_id_to_image_pair(pid)
+            verified[names[a]] += 1
+            verified[names[b]] += 1
+            n_pairs += 1
+    os.replace(tmp, db)
+    return {"matcher": matcher, "verified_pairs": n_pairs, "pairs_per_image": verified}
+
+
+def _map(db: Path, image_dir: Path, out: Path, mapper: str, seed: int, refine_focal: bool) -> dict:
+    import pycolmap
+
+    tmp = _fresh_dir(out.with_name(f".{out.name}.tmp"))
+    pycolmap.set_random_seed(seed)
+    work = tmp / "models"
+    work.mkdir()
+    if mapper == "incremental":
+        opts = pycolmap.IncrementalPipelineOptions()
+        opts.random_seed = seed
+        opts.min_model_size = 3
+        opts.ba_refine_focal_length = refine_focal
+        opts.mapper.abs_pose_refine_focal_length = refine_focal
+        models = pycolmap.incremental_mapping(db, image_dir, work, options=opts)
+    else:
+        opts = pycolmap.GlobalPipelineOptions()
+        opts.random_seed = seed
+        opts.mapper.bundle_adjustment.refine_focal_length = refine_focal
+        models = pycolmap.global_mapping(db, image_dir, work, options=opts)
+    models = [m for m in models.values() if m.num_reg_images() > 0]
+    models.sort(key=lambda m: -m.num_reg_images())
+    if not models:
+        shutil.rmtree(tmp)
+        return {"models": [], "registered": [], "other_models": {}}
+    best = models[0]
+    best.write_binary(str(tmp))
+    shutil.rmtree(work)
+    registered = sorted(im.name for im in best.images.values() if im.has_pose)
+    cameras = {
+        int(k): {"model": c.model.name, "size": [int(c.width), int(c.height)], "params": [float(v) for v in c.params]}
+        for k, c in best.cameras.items()
+    }
+    others = {}
+    for k, m in enumerate(models[1:], start=2):
+        for im in m.images.values():
+            if im.has_pose and im.name not in registered:
+                others[im.name] = k
+    _replace_dir(tmp, out)
+    return {
+        "models": [int(m.num_reg_images()) for m in models],
+        "registered": registered,
+        "other_models": others,
+        "points": int(best.num_points3D()),
+        "mean_reprojection_error_px": round(float(best.compute_mean_reprojection_error()), 3),
+        "mean_track_length": round(float(best.compute_mean_track_length()), 2),
+        "cameras": cameras,
+    }
+
+
+def _gcp_alignment(rec, observations: list[GcpObservation], threshold: float) -> tuple[Similarity, LocalFrame, dict]:  # noqa: ANN001
+    from .cameras import Camera
+
+    by_name = {im.name: im for im in rec.images.values() if im.has_pose}
+    points: dict[str, list[GcpObservation]] = {}
+    for ob in observations:
+        points.setdefault(ob.name, []).append(ob)
+    tri, geo, names, skipped = [], [], [], {}
+    for name, obs in points.items():
+        usable = [o for o in obs if o.image in by_name]
+        if len(usable) < 2:
+            skipped[name] = f"seen in {len(usable)} registered image(s); needs 2"
+            continue
+        centers, dirs = [], []
+        for o in usable:
+            im = by_name[o.image]
+            c = rec.cameras[im.camera_id]
+            cam = Camera(c.model.name, int(c.width), int(c.height), tuple(c.params))
+            m = np.asarray(im.cam_from_world().matrix(), np.float64)
+            ray = cam.cam_from_img(np.array([[o.x, o.y]]))[0]
+            centers.append(-m[:, :3].T @ m[:, 3])
+            dirs.append(m[:, :3].T @ ray)
+        point, angle = triangulate_rays(np.array(centers), np.array(dirs))
+        if angle < 1.0:
+            skipped[name] = f"rays meet at {angle:.2f} deg (too close to parallel)"
+            continue
+        tri.append(point)
+        geo.append((usable[0].lat, usable[0].lon, usable[0].alt))
+        names.append(name)
+    if len(tri) < 3:
+        raise InputError(
+            f"control points: {len(tri)} usable, 3 needed ("
+            + "; ".join(f"{k}: {v}" for k, v in skipped.items()) + ")"
+        )
+    geo_a = np.array(geo)
+    frame = LocalFrame.around(geo_a[:, 0], geo_a[:, 1], geo_a[:, 2])
+    enu = frame.enu_from_geodetic(geo_a[:, 0], geo_a[:, 1], geo_a[:, 2])
+    tri_a = np.array(tri)
+    if is_collinear(enu):
+        raise InputError("control points are collinear: at least 3 not on one line are needed")
+    sim, inliers = ransac_similarity(tri_a, enu, threshold)
+    res = np.linalg.norm(sim.apply(tri_a) - enu, axis=1)
+    info = {
+        "source": "gcp",
+        "points": {n: {"residual_m": round(float(r), 4), "inlier": bool(i)}
+                   for n, r, i in zip(names, res, inliers, strict=True)},  # fmt: skip
+        "skipped_points": skipped,
+        "rms_m": round(float(np.sqrt(np.mean(res[inliers] ** 2))), 4),
+    }
+    return sim, frame, info
+
+
+def _nadir_fix(C: np.ndarray, enu: np.ndarray, view_dirs: np.ndarray) -> Similarity:
+    """Similarity for camera centres along one line: the roll about the line comes from assuming that
+    the cameras look straight down on average (a synthetic point below each end of the line)."""
+    base = umeyama(C, enu)
+    spread = float(np.linalg.norm(enu - enu.mean(0), axis=1).max()) or 1.0
+    down_model = view_dirs.mean(0)
+    down_model /= np.linalg.norm(down_model)
+    src = np.vstack([C, C.mean(0) + down_model * spread / base.scale])
+    dst = np.vstack([enu, enu.mean(0) + np.array([0.0, 0.0, -spread])])
+    return umeyama(src, dst)
+
+
+def _georeference(sfm: Path, out: Path, images: dict[str, ImageInfo], geo_positions: dict, options: ReconstructOptions,
+                  warnings: list[str]) -> dict:  # fmt: skip
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(sfm))
+    reg = sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name)
+    frame: LocalFrame | None = None
+    sim = Similarity.identity()
+    info: dict = {"source": "none"}
+    gcp_error = None
+    if options.gcp:
+        try:
+            sim, frame, info = _gcp_alignment(rec, read_gcp_file(options.gcp), options.gcp_threshold)
+        except InputError as exc:
+            gcp_error = str(exc)
+            warnings.append(f"{options.gcp}: {exc}; falling back to GPS")
+    if frame is None:
+        names, pos = [], []
+        for im in reg:
+            p = geo_positions.get(im.name)
+            if p is None and im.name in images and images[im.name].has_gps and images[im.name].alt is not None:
+                p = (images[im.name].lat, images[im.name].lon, images[im.name].alt)
+            if p is not None and p[2] is not None:
+                names.append(im.name)
+                pos.append(p)
+        if len(pos) >= 3:
+            pos_a = np.array(pos, np.float64)
+            frame = LocalFrame.around(pos_a[:, 0], pos_a[:, 1], pos_a[:, 2])
+            enu = frame.enu_from_geodetic(pos_a[:, 0], pos_a[:, 1], pos_a[:, 2])
+            by = {im.name: im for im in reg}
+            C = np.array([by[n].projection_center() for n in names])
+            spread = float(np.linalg.norm(enu - enu.mean(0), axis=1).max())
+            if spread < 3 * options.gps_threshold / 5:
+                warnings.append(f"GPS positions spread over only {spread:.1f} m: too little for a scale; unscaled")
+                frame = None
+            elif is_collinear(enu):
+                dirs = np.array([by[n].viewing_direction() for n in names])
+                sim = _nadir_fix(C, enu, dirs)
+                inliers = np.ones(len(names), bool)
+                warnings.append("GPS positions lie on one line: the roll about it assumes nadir views")
+            else:
+                sim, inliers = ransac_similarity(C, enu, options.gps_threshold, seed=options.seed)
+            if frame is not None:
+                res = np.linalg.norm(sim.apply(C) - enu, axis=1)
+                rejected_gps = [n for n, ok in zip(names, inliers, strict=True) if not ok]
+                if rejected_gps:
+                    warnings.append(f"GPS of {len(rejected_gps)} image(s) disagrees with the reconstruction by more "
+                                    f"than {options.gps_threshold:g} m: {', '.join(rejected_gps[:5])}")  # fmt: skip
+                info = {
+                    "source": "geo.txt" if geo_positions else "exif",
+                    "images_with_gps": len(names),
+                    "inliers": int(inliers.sum()),
+                    "rms_m": round(float(np.sqrt(np.mean(res[inliers] ** 2))), 4),
+                    "max_m": round(float(res[inliers].max()), 4),
+                    "residuals_m": {n: round(float(r), 4) for n, r in zip(names, res, strict=True)},
+                    "gps_outliers": rejected_gps,
+                }
+        elif options.gcp is None:
+            warnings.append(f"only {len(pos)} registered image(s) have GPS: the reconstruction is not metric")
+    unscaled = frame is None
+    if unscaled and options.scale_from is not None:
+        d_model = check_scale_from(options.scale_from)
+        sim = Similarity(options.scale_from[6] / d_model, np.eye(3), np.zeros(3))
+        info = {"source": "scale_from", "scale": sim.scale, "points": list(options.scale_from[:6]),
+                "distance_m": options.scale_from[6]}  # fmt: skip
+        unscaled = False
+    elif not unscaled and options.scale_from is not None:
+        warnings.append("--scale-from ignored: the reconstruction is already georeferenced")
+    if gcp_error:
+        info["gcp_error"] = gcp_error
+    rec.transform(sim.to_pycolmap())
+    tmp = _fresh_dir(out.with_name(f".{out.name}.tmp"))
+    rec.write_binary(str(tmp))
+    geo = frame.geo_origin if frame is not None else None
+    with atomic_write(tmp / "geo_origin.json", "w") as handle:
+        json.dump({"geo": json.loads(geo.to_json()) if geo else None, "unscaled": unscaled, "frame": "ENU"
+                   if geo else "model"}, handle)  # fmt: skip
+    _replace_dir(tmp, out)
+    gsd = _ground_sample_distance(rec)
+    return {
+        **info,
+        "unscaled": unscaled,
+        "geo": json.loads(geo.to_json()) if geo else None,
+        "similarity": sim.to_dict(),
+        "gsd": gsd,
+    }
+
+
+def _ground_sample_distance(rec) -> dict:  # noqa: ANN001
+    """Median over images of (median depth of the sparse points it sees) / focal length: model units per pixel."""
+    xyz = {pid: p.xyz for pid, p in rec.points3D.items()}
+    per_image = []
+    for im in rec.images.values():
+        if not im.has_pose:
+            continue
+        pts = [xyz[p.point3D_id] for p in im.points2D if p.has_point3D()]
+        if len(pts) < 10:
+            continue
+        m = np.asarray(im.cam_from_world().matrix(), np.float64)
+        z = np.array(pts) @ m[2, :3] + m[2, 3]
+        cam = rec.cameras[im.camera_id]
+        per_image.append((float(np.median(z[z > 0])) / float(cam.mean_focal_length()), max(cam.width, cam.height)))
+    if not per_image:
+        return {"per_pixel": None, "image_size": None}
+    a = np.array(per_image)
+    return {"per_pixel": float(np.median(a[:, 0])), "image_size": int(a[:, 1].max())}
+
+
+def choose_dense_size(options: ReconstructOptions, gsd: dict, unscaled: bool) -> int:
+    """Longest side of the dense images: the GSD aims at half the target grid, never above the originals."""
+    full = int(gsd.get("image_size") or options.max_image_size)
+    if options.dense_size is not None:
+        return min(options.dense_size, full)
+    if unscaled or not gsd.get("per_pixel"):
+        return min(full, 1600)
+    scale = min(1.0, (options.target_grid / 2.0) / float(gsd["per_pixel"]))
+    return int(max(min(full, 400), round(full * scale)))
+
+
+def _undistort(sparse: Path, image_dir: Path, dense: Path, size: int) -> dict:
+    import pycolmap
+
+    tmp = _fresh_dir(dense.with_name(f".{dense.name}.tmp"))
+    opts = pycolmap.UndistortCameraOptions()
+    opts.max_image_size = size
+    pycolmap.undistort_images(str(tmp), str(sparse), str(image_dir), undistort_options=opts)
+    rec = pycolmap.Reconstruction(str(tmp / "sparse"))
+    cam = next(iter(rec.cameras.values()))
+    _replace_dir(tmp, dense)
+    return {"dense_size": size, "camera": [int(cam.width), int(cam.height)], "images": int(rec.num_reg_images())}
+
+
+def _stereo(dense: Path, mode: str, options: ReconstructOptions, key: str, progress: bool) -> dict:
+    stereo = dense / "stereo"
+    key_file = stereo / ".stereo_key"
+    if not (key_file.is_file() and key_file.read_text() == key):
+        # Maps from other settings must not be mistaken for finished views of this run.
+        for sub in ("depth_maps", "normal_maps"):
+            _fresh_dir(stereo / sub)
+        with atomic_write(key_file, "w") as handle:
+            handle.write(key)
+    if mode == "cuda":
+        import pycolmap
+
+        pm = pycolmap.PatchMatchOptions()
+        pm.geom_consistency = True
+        pycolmap.patch_match_stereo(str(dense), options=pm)
+        stats = {"method": "colmap patch_match_stereo (CUDA)"}
+    else:
+        from .mvs import run_mvs
+
+        per_view = run_mvs(dense, options.mvs, progress=progress)
+        stats = {
+            "method": "plane sweep (CPU)",
+            "views": per_view,
+            "mean_valid": round(float(np.mean([v["geometric_valid"] for v in per_view.values()])), 4),
+        }
+    link = dense / "depth_maps"
+    if link.is_symlink() or link.is_file():
+        link.unlink()
+    elif link.exists():
+        shutil.rmtree(link)
+    link.symlink_to(Path("stereo") / "depth_maps", target_is_directory=True)
+    return stats
+
+
+def _fuse(dense: Path, options: ReconstructOptions, geo: GeoOrigin | None, meta: dict) -> dict:
+    import pycolmap
+    from plyfile import PlyData
+
+    opts = pycolmap.StereoFusionOptions()
+    opts.min_num_pixels = options.fusion_min_pixels
+    opts.max_reproj_error = options.fusion_max_reproj_error
+    opts.max_depth_error = options.fusion_max_depth_error
+    opts.max_normal_error = options.fusion_max_normal_error
+    raw = dense / ".fused_colmap.ply"
+    pycolmap.stereo_fusion(str(raw), str(dense), workspace_format="COLMAP", input_type="geometric",
+                           options=opts, output_type="PLY")  # fmt: skip
+    with open(raw, "rb") as handle:
+        v = PlyData.read(handle)["vertex"].data
+    xyz = np.column_stack([v["x"], v["y"], v["z"]]).astype(np.float64)
+    points = make_points(xyz, red=np.asarray(v["red"], np.uint8), green=np.asarray(v["green"], np.uint8),
+                         blue=np.asarray(v["blue"], np.uint8))  # fmt: skip
+    write_ply(dense / "fused.ply", PointCloud(points, geo, meta))
+    raw.unlink()
+    for extra in dense.glob(".fused_colmap.ply*"):
+        extra.unlink()
+    return {"points": int(len(xyz))}
+
+
+# --- Driver ----------------------------------------------------------------------------------------
+
+
+@dataclass
+class ReconstructionResult:
+    workdir: Path
+    report: dict
+    registered: list[str]
+    rejected: dict[str, str]
+    unscaled: bool
+    geo: GeoOrigin | None
+    fused: Path | None
+    warnings: list[str]
+
+
+def _versions() -> dict:
+    import cv2
+    import pycolmap
+
+    from . import __version__
+
+    return {
+        "debris_twin": __version__, "pycolmap": pycolmap.__version__,
+        "colmap": getattr(pycolmap, "COLMAP_version", None),
+        "opencv": cv2.__version__, "numpy": np.__version__, "pycolmap_cuda": bool(pycolmap.has_cuda),
+    }  # fmt: skip
+
+
+def _resolve_dense(mode: str) -> str:
+    import pycolmap
+
+    if mode == "cuda" and not pycolmap.has_cuda:
+        raise InputError(
+            "--dense cuda needs pycolmap built with CUDA (pycolmap.has_cuda is False here); use --dense cpu"
+        )
+    if mode == "auto":
+        return "cuda" if pycolmap.has_cuda else "cpu"
+    return mode
+
+
+def reconstruct(images_dir: str | os.PathLike[str], workdir: str | os.PathLike[str],
+                options: ReconstructOptions | None = None, progress: bool = False,
+                verbose: bool = False) -> ReconstructionResult:  # fmt: skip
+    """Run (or resume) the whole reconstruction; see the module docstring for the stages and files."""
+    options = options or ReconstructOptions()
+    options.validate()
+    image_dir, workdir = Path(images_dir), Path(workdir)
+    dense_mode = _resolve_dense(options.dense)
+    _quiet_pycolmap(verbose)
+    geo_positions: dict[str, tuple[float, float, float | None]] = {}
+    if options.geo:
+        geo_positions = {k: (p.lat, p.lon, p.alt) for k, p in read_geo_txt(options.geo).items()}
+    if options.gcp:
+        read_gcp_file(options.gcp)  # a malformed file fails now, not after SfM
+    images, rejected_scan = scan_images(image_dir, progress=progress)
+    rejected: dict[str, str] = {r.name: r.reason for r in rejected_scan}
+    if len(images) < MIN_IMAGES:
+        listing = "; ".join(f"{r.name}: {r.reason}" for r in rejected_scan[:5])
+        raise InputError(f"{image_dir}: {len(images)} usable image(s), at least {MIN_IMAGES} needed"
+                         + (f" ({len(rejected_scan)} rejected: {listing})" if rejected_scan else ""))  # fmt: skip
+    groups = camera_groups(images)
+    if len(groups) > 1 and not options.allow_mixed_cameras:
+        listing = ", ".join(f"{n} x {label}" for label, n in groups)
+        raise InputError(f"{image_dir}: images from {len(groups)} different cameras ({listing}); "
+                         "fly one camera per survey, or pass --allow-mixed-cameras to calibrate each "
+                         "separately")  # fmt: skip
+    warnings: list[str] = []
+    if geo_positions:
+        missing = [im.name for im in images if im.name not in geo_positions]
+        if missing:
+            warnings.append(f"{options.geo}: no position for {len(missing)} image(s), e.g. {missing[0]}")
+    workdir.mkdir(parents=True, exist_ok=True)
+    report: dict = {
+        "images_dir": str(image_dir.resolve()),
+        "options": options.to_dict(),
+        "versions": _versions(),
+        "images": {"found": len(images) + len(rejected_scan), "usable": len(images)},
+        "stages": {},
+        "warnings": warnings,
+    }
+
+    def save() -> None:
+        with atomic_write(workdir / "reconstruction.json", "w") as handle:
+            json.dump(report, handle, indent=1, default=str)
+
+    stages = Stages(workdir, report, save)
+    by_name = {im.name: im for im in images}
+    db = workdir / "database.db"
+    prior_pos = {k: v for k, v in geo_positions.items() if v[2] is not None and k in by_name}
+    focal = focal_prior(images) if len(groups) == 1 else None
+    refine_focal = focal is None if options.refine_focal is None else options.refine_focal
+    report["camera"] = {"focal_prior_px": focal, "focal_source": "EXIF 35 mm equivalent" if focal else
+                        "COLMAP default (no EXIF 35 mm focal length)", "refine_focal": refine_focal}  # fmt: skip
+    if focal is None:
+        warnings.append("no EXIF 35 mm focal length: the focal length is self-calibrated, which over flat ground "
+                        "seen straight down leaves the vertical scale uncertain (use GCPs or oblique "
+                        "views)")  # fmt: skip
+    k_feat, feat = stages.run(
+        "features",
+        {"images": [(im.name, im.sha1) for im in images], "size": options.max_image_size,
+         "features": options.max_features, "camera": options.camera_model, "priors": prior_pos,
+         "mixed": len(groups) > 1, "focal": focal},
+        [db],
+        lambda: _extract(db, image_dir, images, options, prior_pos, len(groups) > 1, focal),
+    )  # fmt: skip
+    matcher = _resolve_matcher(options, len(images), int(feat.get("pose_priors", 0)))
+    k_match, match = stages.run("matches", {"up": k_feat, "matcher": matcher}, [db],
+                                lambda: _match(db, matcher, len(images)))  # fmt: skip
+    if match["verified_pairs"] == 0:
+        raise InputError(f"{image_dir}: the {len(images)} images do not overlap: no pair has enough verified "
+                         "feature matches (is this one survey?)")  # fmt: skip
+    sfm = workdir / "sfm"
+    k_map, mapping = stages.run(
+        "mapping", {"up": k_match, "mapper": options.mapper, "seed": options.seed, "refine_focal": refine_focal},
+        [sfm], lambda: _map(db, image_dir, sfm, options.mapper, options.seed, refine_focal),
+    )  # fmt: skip
+    registered = list(mapping.get("registered", []))
+    for im in images:
+        if im.name in registered:
+            continue
+        n_kp = feat["keypoints"].get(im.name, 0)
+        n_pairs = match["pairs_per_image"].get(im.name, 0)
+        if n_kp < 20:
+            rejected[im.name] = f"only {n_kp} features (blank, blurred or overexposed?)"
+        elif n_pairs == 0:
+            rejected[im.name] = "no verified matches with any other image (no overlap)"
+        elif im.name in mapping.get("other_models", {}):
+            rejected[im.name] = (f"registered only in a separate model {mapping['other_models'][im.name]} "
+                                 "that does not overlap the main one")  # fmt: skip
+        else:
+            rejected[im.name] = f"matched {n_pairs} image(s) but the mapper could not register it"
+    report["registered"] = registered
+    report["rejected"] = dict(sorted(rejected.items()))
+    report["sfm"] = {k: v for k, v in mapping.items() if k not in ("registered", "other_models")}
+    save()
+    if not registered:
+        raise InputError(f"{image_dir}: nothing registered: 0 of {len(images)} usable images "
+                         f"({len(rejected_scan)} unreadable, {match['verified_pairs']} verified pairs)")  # fmt: skip
+    sparse = workdir / "sparse"
+    georef_key = {"up": k_map, "geo": file_sha1(options.geo), "gcp": file_sha1(options.gcp),
+                  "gps": {n: (by_name[n].lat, by_name[n].lon, by_name[n].alt) for n in registered},
+                  "scale_from": options.scale_from, "thr": (options.gps_threshold, options.gcp_threshold)}  # fmt: skip
+    georef_warnings: list[str] = []
+    k_geo, georef = stages.run("georef", georef_key, [sparse],
+                               lambda: {**_georeference(sfm, sparse, by_name, geo_positions, options,
+                                                        georef_warnings), "warnings": georef_warnings})  # fmt: skip
+    warnings.extend(georef.get("warnings", []))
+    unscaled = bool(georef["unscaled"])
+    geo = GeoOrigin.from_json(json.dumps(georef["geo"]), str(sparse)) if georef.get("geo") else None
+    report["georef"] = {k: v for k, v in georef.items() if k != "warnings"}
+    report["unscaled"] = unscaled
+    save()
+    result = ReconstructionResult(workdir, report, registered, dict(sorted(rejected.items())), unscaled, geo, None,
+                                  warnings)  # fmt: skip
+    if dense_mode == "off":
+        return result
+    if len(registered) < 2:
+        raise InputError(f"{image_dir}: dense reconstruction needs 2 or more registered images, got {len(registered)}")
+    dense = workdir / "dense"
+    size = choose_dense_size(options, georef.get("gsd", {}), unscaled)
+    k_und, und = stages.run("undistort", {"up": k_geo, "size": size}, [dense / "sparse", dense / "images"],
+                            lambda: _undistort(sparse, image_dir, dense, size))  # fmt: skip
+    report["dense"] = {"size": und["camera"], "mode": dense_mode}
+    stereo_key = {"up": k_und, "mode": dense_mode, "mvs": options.mvs.to_dict() if dense_mode == "cpu" else None}
+    k_st, stereo = stages.run("stereo", stereo_key, [dense / "stereo" / "depth_maps"],
+                              lambda: _stereo(dense, dense_mode, options, _hash(stereo_key), progress))  # fmt: skip
+    report["dense"]["stereo"] = {k: v for k, v in stereo.items() if k != "views"}
+    meta = {"stage": "reconstruct", "unscaled": unscaled, "georef": georef.get("source"),
+            "registered": len(registered)}  # fmt: skip
+    fusion_key = {"up": k_st, "geo": georef.get("geo"), "meta": meta,
+                  "opts": [options.fusion_min_pixels, options.fusion_max_reproj_error, options.fusion_max_depth_error,
+                           options.fusion_max_normal_error]}  # fmt: skip
+    _, fused = stages.run("fusion", fusion_key, [dense / "fused.ply"], lambda: _fuse(dense, options, geo, meta))
+    report["dense"]["points"] = fused["points"]
+    save()
+    result.fused = dense / "fused.ply"
+    return result
+
+
+def with_options(options: ReconstructOptions, **changes: object) -> ReconstructOptions:
+    """A copy with some fields changed (MVS ones under `mvs_<name>`)."""
+    mvs = {k[4:]: v for k, v in changes.items() if k.startswith("mvs_")}
+    rest = {k: v for k, v in changes.items() if not k.startswith("mvs_")}
+    return replace(options, mvs=replace(options.mvs, **mvs), **rest)
+
+
+__all__ = ["ReconstructOptions", "ReconstructionResult", "Rejected", "reconstruct", "choose_dense_size"]
