@@ -1,0 +1,176 @@
+"""`import-reconstruction`: bring a COLMAP model (and its dense cloud) from another tool into WORKDIR.
+
+What it writes is what `reconstruct` writes, so the next stages cannot tell the difference:
+WORKDIR/sparse/ (binary COLMAP model, + geo_origin.json), WORKDIR/dense/fused.ply (x y z double,
+red green blue uchar when the input has colour, geographic origin) and WORKDIR/reconstruction.json.
+
+The frame, in order of precedence:
+1. `--gcp`, `--geo`, or `--images` whose EXIF has GPS: the model (and cloud, assumed in the model's
+   frame, as COLMAP's fused.ply is) is aligned to local ENU metres like a fresh reconstruction;
+2. `--epsg N`, or a LAS/LAZ cloud that names its CRS: model and cloud are already in that projected
+   CRS (an OpenDroneMap or Metashape export); they are shifted by a round offset, kept in the origin;
+3. a PLY cloud with a debris_twin_geo origin: kept as it is;
+4. nothing: the result is marked unscaled, unless `--scale-from` gives a distance.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from .atomic import atomic_write
+from .errors import InputError
+from .georef import Similarity
+from .plyio import GeoOrigin, PointCloud, make_points, read_ply, write_ply
+from .reconstruct import ReconstructOptions, _fresh_dir, _georeference, _replace_dir, _versions, check_scale_from
+
+
+def find_model_dir(path: Path) -> Path:
+    """The folder holding cameras/images files: `path` itself or its only model subfolder (sparse/0)."""
+    if not path.is_dir():
+        raise InputError(f"{path}: no such COLMAP model directory")
+
+    def is_model(p: Path) -> bool:
+        return all((p / f"{n}.bin").is_file() or (p / f"{n}.txt").is_file() for n in ("cameras", "images"))
+
+    if is_model(path):
+        return path
+    subs = [p for p in sorted(path.iterdir()) if p.is_dir() and is_model(p)]
+    if len(subs) == 1:
+        return subs[0]
+    if len(subs) > 1:
+        raise InputError(f"{path}: holds {len(subs)} models ({', '.join(p.name for p in subs)}); give one of them")
+    raise InputError(f"{path}: not a COLMAP model (cameras.bin/.txt and images.bin/.txt are missing)")
+
+
+def _read_cloud(path: Path, epsg: int | None) -> PointCloud:
+    if path.suffix.lower() in (".las", ".laz"):
+        from .lasio import las_to_cloud
+
+        return las_to_cloud(path, epsg)
+    if path.suffix.lower() != ".ply":
+        raise InputError(f"{path}: the dense cloud must be .ply, .las or .laz")
+    cloud = read_ply(path)
+    p = cloud.points
+    fields = {c: np.asarray(p[c]) for c in ("red", "green", "blue") if c in cloud.names}
+    if fields and any(a.dtype != np.uint8 for a in fields.values()):
+        top = max(int(a.max()) for a in fields.values()) if len(p) else 0
+        fields = {c: (a.astype(np.float64) / (257.0 if top > 255 else 1.0)).clip(0, 255).astype(np.uint8)
+                  for c, a in fields.items()}  # fmt: skip
+    return PointCloud(make_points(cloud.xyz, **fields), cloud.geo, dict(cloud.meta))
+
+
+def import_reconstruction(
+    colmap_dir: str | os.PathLike[str],
+    workdir: str | os.PathLike[str],
+    cloud: str | os.PathLike[str] | None = None,
+    images: str | os.PathLike[str] | None = None,
+    geo: str | None = None,
+    gcp: str | None = None,
+    epsg: int | None = None,
+    scale_from: tuple[float, ...] | None = None,
+) -> dict:
+    """Import a model (and cloud) into WORKDIR; returns the report written to reconstruction.json."""
+    import pycolmap
+
+    from .georef import read_geo_txt
+    from .images import scan_images
+
+    model_dir = find_model_dir(Path(colmap_dir))
+    workdir = Path(workdir)
+    if scale_from is not None:
+        check_scale_from(scale_from)
+    try:
+        rec = pycolmap.Reconstruction(str(model_dir))
+    except Exception as exc:  # pycolmap raises plain RuntimeError/ValueError for any unreadable model
+        msg = str(exc).strip().splitlines()[-1] if str(exc).strip() else type(exc).__name__
+        raise InputError(f"{model_dir}: unreadable COLMAP model ({msg})") from None
+    registered = sorted(im.name for im in rec.images.values() if im.has_pose)
+    if not registered:
+        raise InputError(f"{model_dir}: the model has no registered images (no image with a pose)")
+    dense = _read_cloud(Path(cloud), epsg) if cloud is not None else None
+    if dense is not None and len(dense) == 0:
+        raise InputError(f"{cloud}: the cloud has no points")
+    infos = {}
+    if images is not None:
+        good, _ = scan_images(images)
+        infos = {im.name: im for im in good}
+    positions = {k: (p.lat, p.lon, p.alt) for k, p in read_geo_txt(geo).items()} if geo else {}
+    has_gps = sum(1 for n in registered if (n in infos and infos[n].has_gps) or n in positions) >= 3
+    warnings: list[str] = []
+    workdir.mkdir(parents=True, exist_ok=True)
+    sparse = workdir / "sparse"
+    info: dict
+    if gcp or has_gps:
+        options = ReconstructOptions(geo=geo, gcp=gcp, scale_from=scale_from)
+        info = _georeference(model_dir, sparse, infos, positions, options, warnings)
+        sim = Similarity(info["similarity"]["scale"], np.array(info["similarity"]["rotation"]),
+                         np.array(info["similarity"]["translation"]))  # fmt: skip
+        origin = GeoOrigin(**info["geo"]) if info.get("geo") else None
+        unscaled = bool(info["unscaled"])
+        if dense is not None and dense.geo is not None:
+            warnings.append(f"{cloud}: its own geographic origin is replaced by the new alignment")
+    else:
+        code = epsg if epsg is not None else (dense.geo.epsg if dense is not None and dense.geo else None)
+        if code is not None:
+            # Model (and a PLY cloud) are in the projected CRS; a LAS cloud was already shifted when read.
+            centres = np.array([rec.images[i].projection_center() for i in rec.reg_image_ids()])
+            if dense is not None and dense.geo is not None and dense.geo.offset is not None:
+                offset = np.array(dense.geo.offset)
+            else:
+                offset = np.round(centres.mean(axis=0))
+            sim = Similarity(1.0, np.eye(3), -offset)
+            origin = GeoOrigin(epsg=int(code), offset=tuple(float(v) for v in offset))
+            unscaled = False
+            if dense is not None and dense.geo is None:
+                dense = PointCloud(dense.points, None, dense.meta)
+                dense.points["x"] -= offset[0]
+                dense.points["y"] -= offset[1]
+                dense.points["z"] -= offset[2]
+            info = {"source": f"EPSG:{code}"}
+        elif dense is not None and dense.geo is not None:
+            sim, origin, unscaled = Similarity.identity(), dense.geo, bool(dense.meta.get("unscaled", False))
+            info = {"source": "cloud geo origin"}
+        elif scale_from is not None:
+            s = scale_from[6] / check_scale_from(scale_from)
+            sim, origin, unscaled = Similarity(s, np.eye(3), np.zeros(3)), None, False
+            info = {"source": "scale_from", "scale": s}
+        else:
+            sim, origin, unscaled = Similarity.identity(), None, True
+            info = {"source": "none"}
+            warnings.append("no GPS, control points or CRS: the imported reconstruction is not metric")
+        rec.transform(sim.to_pycolmap())
+        tmp = _fresh_dir(sparse.with_name(f".{sparse.name}.tmp"))
+        rec.write_binary(str(tmp))
+        with atomic_write(tmp / "geo_origin.json", "w") as handle:
+            json.dump({"geo": json.loads(origin.to_json()) if origin else None, "unscaled": unscaled}, handle)
+        _replace_dir(tmp, sparse)
+        if dense is not None and code is not None:
+            sim = Similarity.identity()  # already shifted above
+    n_points = None
+    if dense is not None:
+        xyz = sim.apply(dense.xyz) if info.get("source") not in ("cloud geo origin",) else dense.xyz
+        fields = {c: dense.points[c] for c in ("red", "green", "blue") if dense.has(c)}
+        meta = {"stage": "import-reconstruction", "unscaled": unscaled, "georef": info.get("source")}
+        write_ply(workdir / "dense" / "fused.ply", PointCloud(make_points(xyz, **fields), origin, meta))
+        n_points = len(xyz)
+    report = {
+        "imported": {"model": str(model_dir.resolve()), "cloud": str(Path(cloud).resolve()) if cloud else None},
+        "versions": _versions(),
+        "registered": registered,
+        "rejected": {},
+        "georef": {**info, "geo": json.loads(origin.to_json()) if origin else None},
+        "unscaled": unscaled,
+        "dense": {"points": n_points},
+        "warnings": warnings,
+    }
+    with atomic_write(workdir / "reconstruction.json", "w") as handle:
+        json.dump(report, handle, indent=1, default=str)
+    stale = workdir / ".stages"
+    if stale.exists():
+        shutil.rmtree(stale)  # a later `reconstruct` in this folder must not take these files for its own
+    return report
