@@ -77,7 +77,7 @@ def site_spec(seed: int, images: int, resolution: tuple[int, int]) -> dict:
     f["images"] = images
     f["heading_deg"] = float(rng.choice([0.0, 90.0, float(rng.uniform(0, 180))]))
     f["oblique"]["passes"] = int(rng.integers(0, 3))
-    f["oblique"]["tilt_deg"] = float(rng.uniform(20, 35))
+    f["oblique"]["tilt_deg"] = float(rng.uniform(20, 30))  # the spec refuses views that reach the horizon
     spec["camera"]["resolution"] = list(resolution)
     r = spec["render"]
     r["jpeg_quality"] = int(rng.integers(70, 95))
@@ -100,8 +100,12 @@ def main() -> None:
     jobs = [("train", 1000 + k) for k in range(args.train)] + [("val", 5000 + k) for k in range(args.val)]
     for split, seed in jobs:
         spec_path = args.out / "specs" / f"{split}_{seed}.toml"
-        spec_path.write_text(dump_toml(site_spec(seed, args.images, (width, height))))
+        if not spec_path.is_file():  # a spec already there is the record of a site rendered from it
+            spec_path.write_text(dump_toml(site_spec(seed, args.images, (width, height))))
         site = args.out / split / str(seed)
+        if (site / "truth" / "site.json").is_file() and (site / "scene.blend").is_file():
+            print(f"{split} site {seed}: done", flush=True)
+            continue
         print(f"{split} site {seed} -> {site}", flush=True)
         subprocess.run([sys.executable, str(REPO / "scripts" / "make_site.py"), str(spec_path), "-o", str(site),
                         "--quiet"], check=True)  # fmt: skip
