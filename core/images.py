@@ -155,7 +155,7 @@ def scan_images(folder: str | os.PathLike[str], progress: bool = False) -> tuple
     from tqdm import tqdm
 
     good, bad = [], []
-    for name in tqdm(names, desc="images", unit="img", disable=not progress, leave=False):
+    for name in tqdm(names, desc="images", unit="img", disable=None if progress else True, leave=False):
         try:
             good.append(read_image_info(folder / name, name))
         except (ValueError, OSError) as exc:

@@ -507,7 +507,7 @@ def run_mvs(dense_dir: str | os.PathLike[str], options: MvsOptions, progress: bo
 
     stats: dict[str, dict] = {}
     photometric: dict[int, np.ndarray] = {}
-    for i, v in enumerate(tqdm(views, desc="stereo", unit="view", disable=not progress, leave=False)):
+    for i, v in enumerate(tqdm(views, desc="stereo", unit="view", disable=None if progress else True, leave=False)):
         path = depth_map_path(dense_dir, v.name, "photometric")
         if path.is_file():
             try:
@@ -519,7 +519,8 @@ def run_mvs(dense_dir: str | os.PathLike[str], options: MvsOptions, progress: bo
         depth, _ = sweep_view(v, [views[j] for j in v.sources], gray(i), [gray(j) for j in v.sources], options)
         write_colmap_array(path, depth)
         photometric[i] = depth
-    for i, v in enumerate(tqdm(views, desc="consistency", unit="view", disable=not progress, leave=False)):
+    bar = tqdm(views, desc="consistency", unit="view", disable=None if progress else True, leave=False)
+    for i, v in enumerate(bar):
         depth = consistency_filter(i, views, photometric, options)
         normals = normals_from_depth(depth, v.K)
         write_colmap_array(normal_map_path(dense_dir, v.name, "geometric"), normals)

@@ -170,14 +170,24 @@ class PeakMemory:
 class Stages:
     """Runs named stages once per set of inputs; a stage's stamp is written only after its outputs."""
 
-    def __init__(self, workdir: Path, report: dict, on_change: Callable[[], None]) -> None:
+    def __init__(self, workdir: Path, report: dict, on_change: Callable[[], None], progress: bool = False,
+                 total: int = 7) -> None:  # fmt: skip
+        from tqdm import tqdm
+
         self.workdir = workdir
         self.report = report
         self.on_change = on_change
         (workdir / ".stages").mkdir(parents=True, exist_ok=True)
+        # One bar over the stages (pycolmap's own stages report no progress of their own).
+        self.bar = tqdm(total=total, desc="reconstruct", unit="stage", disable=None if progress else True)
+
+    def close(self) -> None:
+        self.bar.close()
 
     def run(self, name: str, key: dict, outputs: list[Path], fn: Callable[[], dict]) -> tuple[str, dict]:
         digest = _hash(key)
+        self.bar.set_postfix_str(name)
+        self.bar.update(0)
         stamp_path = self.workdir / ".stages" / f"{name}.json"
         if stamp_path.is_file() and all(p.exists() for p in outputs):
             try:
@@ -187,6 +197,7 @@ class Stages:
             if stamp.get("key") == digest:
                 self.report["stages"][name] = {**stamp.get("timing", {}), "skipped": True}
                 self.on_change()
+                self.bar.update(1)
                 return digest, stamp.get("result", {})
         stamp_path.unlink(missing_ok=True)
         start = time.perf_counter()
@@ -197,6 +208,7 @@ class Stages:
             json.dump({"key": digest, "timing": timing, "result": result}, handle, default=str)
         self.report["stages"][name] = {**timing, "skipped": False}
         self.on_change()
+        self.bar.update(1)
         return digest, result
 
 
@@ -376,7 +388,7 @@ def _map(db: Path, image_dir: Path, out: Path, mapper: str, seed: int, refine_fo
     shutil.rmtree(work)
     registered = sorted(im.name for im in best.images.values() if im.has_pose)
     cameras = {
-        int(k): {"model": c.model.name, "size": [int(c.width), int(c.height)], "params": [float(v) for v in c.params]}
+        str(k): {"model": c.model.name, "size": [int(c.width), int(c.height)], "params": [float(v) for v in c.params]}
         for k, c in best.cameras.items()
     }
     others = {}
@@ -735,98 +747,105 @@ def reconstruct(images_dir: str | os.PathLike[str], workdir: str | os.PathLike[s
         with atomic_write(workdir / "reconstruction.json", "w") as handle:
             json.dump(report, handle, indent=1, default=str)
 
-    stages = Stages(workdir, report, save)
-    by_name = {im.name: im for im in images}
-    db = workdir / "database.db"
-    prior_pos = {k: v for k, v in geo_positions.items() if v[2] is not None and k in by_name}
-    focal = focal_prior(images) if len(groups) == 1 else None
-    refine_focal = focal is None if options.refine_focal is None else options.refine_focal
-    report["camera"] = {"focal_prior_px": focal, "focal_source": "EXIF 35 mm equivalent" if focal else
-                        "COLMAP default (no EXIF 35 mm focal length)", "refine_focal": refine_focal}  # fmt: skip
-    if focal is None:
-        warnings.append("no EXIF 35 mm focal length: the focal length is self-calibrated, which over flat ground "
-                        "seen straight down leaves the vertical scale uncertain (use GCPs or oblique "
-                        "views)")  # fmt: skip
-    k_feat, feat = stages.run(
-        "features",
-        {"images": [(im.name, im.sha1) for im in images], "size": options.max_image_size,
-         "features": options.max_features, "camera": options.camera_model, "priors": prior_pos,
-         "mixed": len(groups) > 1, "focal": focal},
-        [db],
-        lambda: _extract(db, image_dir, images, options, prior_pos, len(groups) > 1, focal),
-    )  # fmt: skip
-    matcher = _resolve_matcher(options, len(images), int(feat.get("pose_priors", 0)))
-    k_match, match = stages.run("matches", {"up": k_feat, "matcher": matcher}, [db],
-                                lambda: _match(db, matcher, len(images)))  # fmt: skip
-    if match["verified_pairs"] == 0:
-        raise InputError(f"{image_dir}: the {len(images)} images do not overlap: no pair has enough verified "
-                         "feature matches (is this one survey?)")  # fmt: skip
-    sfm = workdir / "sfm"
-    k_map, mapping = stages.run(
-        "mapping", {"up": k_match, "mapper": options.mapper, "seed": options.seed, "refine_focal": refine_focal},
-        [sfm], lambda: _map(db, image_dir, sfm, options.mapper, options.seed, refine_focal),
-    )  # fmt: skip
-    registered = list(mapping.get("registered", []))
-    for im in images:
-        if im.name in registered:
-            continue
-        n_kp = feat["keypoints"].get(im.name, 0)
-        n_pairs = match["pairs_per_image"].get(im.name, 0)
-        if n_kp < 20:
-            rejected[im.name] = f"only {n_kp} features (blank, blurred or overexposed?)"
-        elif n_pairs == 0:
-            rejected[im.name] = "no verified matches with any other image (no overlap)"
-        elif im.name in mapping.get("other_models", {}):
-            rejected[im.name] = (f"registered only in a separate model {mapping['other_models'][im.name]} "
-                                 "that does not overlap the main one")  # fmt: skip
-        else:
-            rejected[im.name] = f"matched {n_pairs} image(s) but the mapper could not register it"
-    report["registered"] = registered
-    report["rejected"] = dict(sorted(rejected.items()))
-    report["sfm"] = {k: v for k, v in mapping.items() if k not in ("registered", "other_models")}
-    save()
-    if not registered:
-        raise InputError(f"{image_dir}: nothing registered: 0 of {len(images)} usable images "
-                         f"({len(rejected_scan)} unreadable, {match['verified_pairs']} verified pairs)")  # fmt: skip
-    sparse = workdir / "sparse"
-    georef_key = {"up": k_map, "geo": file_sha1(options.geo), "gcp": file_sha1(options.gcp),
-                  "gps": {n: (by_name[n].lat, by_name[n].lon, by_name[n].alt) for n in registered},
-                  "scale_from": options.scale_from, "thr": (options.gps_threshold, options.gcp_threshold)}  # fmt: skip
-    georef_warnings: list[str] = []
-    k_geo, georef = stages.run("georef", georef_key, [sparse],
-                               lambda: {**_georeference(sfm, sparse, by_name, geo_positions, options,
-                                                        georef_warnings), "warnings": georef_warnings})  # fmt: skip
-    warnings.extend(georef.get("warnings", []))
-    unscaled = bool(georef["unscaled"])
-    geo = GeoOrigin.from_json(json.dumps(georef["geo"]), str(sparse)) if georef.get("geo") else None
-    report["georef"] = {k: v for k, v in georef.items() if k != "warnings"}
-    report["unscaled"] = unscaled
-    save()
-    result = ReconstructionResult(workdir, report, registered, dict(sorted(rejected.items())), unscaled, geo, None,
-                                  warnings)  # fmt: skip
-    if dense_mode == "off":
+    stages = Stages(workdir, report, save, progress=progress, total=7 if dense_mode != "off" else 4)
+    try:
+        by_name = {im.name: im for im in images}
+        db = workdir / "database.db"
+        prior_pos = {k: v for k, v in geo_positions.items() if v[2] is not None and k in by_name}
+        focal = focal_prior(images) if len(groups) == 1 else None
+        refine_focal = focal is None if options.refine_focal is None else options.refine_focal
+        report["camera"] = {"focal_prior_px": focal, "focal_source": "EXIF 35 mm equivalent" if focal else
+                            "COLMAP default (no EXIF 35 mm focal length)", "refine_focal": refine_focal}  # fmt: skip
+        if focal is None:
+            warnings.append("no EXIF 35 mm focal length: the focal length is self-calibrated, which over flat ground "
+                            "seen straight down leaves the vertical scale uncertain (use GCPs or oblique "
+                            "views)")  # fmt: skip
+        k_feat, feat = stages.run(
+            "features",
+            {"images": [(im.name, im.sha1) for im in images], "size": options.max_image_size,
+             "features": options.max_features, "camera": options.camera_model, "priors": prior_pos,
+             "mixed": len(groups) > 1, "focal": focal},
+            [db],
+            lambda: _extract(db, image_dir, images, options, prior_pos, len(groups) > 1, focal),
+        )  # fmt: skip
+        matcher = _resolve_matcher(options, len(images), int(feat.get("pose_priors", 0)))
+        k_match, match = stages.run("matches", {"up": k_feat, "matcher": matcher}, [db],
+                                    lambda: _match(db, matcher, len(images)))  # fmt: skip
+        if match["verified_pairs"] == 0:
+            raise InputError(f"{image_dir}: the {len(images)} images do not overlap: no pair has enough verified "
+                             "feature matches (is this one survey?)")  # fmt: skip
+        sfm = workdir / "sfm"
+        k_map, mapping = stages.run(
+            "mapping", {"up": k_match, "mapper": options.mapper, "seed": options.seed, "refine_focal": refine_focal},
+            [sfm], lambda: _map(db, image_dir, sfm, options.mapper, options.seed, refine_focal),
+        )  # fmt: skip
+        registered = list(mapping.get("registered", []))
+        for im in images:
+            if im.name in registered:
+                continue
+            n_kp = feat["keypoints"].get(im.name, 0)
+            n_pairs = match["pairs_per_image"].get(im.name, 0)
+            if n_kp < 20:
+                rejected[im.name] = f"only {n_kp} features (blank, blurred or overexposed?)"
+            elif n_pairs == 0:
+                rejected[im.name] = "no verified matches with any other image (no overlap)"
+            elif im.name in mapping.get("other_models", {}):
+                rejected[im.name] = (f"registered only in a separate model {mapping['other_models'][im.name]} "
+                                     "that does not overlap the main one")  # fmt: skip
+            else:
+                rejected[im.name] = f"matched {n_pairs} image(s) but the mapper could not register it"
+        report["registered"] = registered
+        report["rejected"] = dict(sorted(rejected.items()))
+        report["sfm"] = {k: v for k, v in mapping.items() if k not in ("registered", "other_models")}
+        save()
+        if not registered:
+            raise InputError(f"{image_dir}: nothing registered: 0 of {len(images)} usable images "
+                             f"({len(rejected_scan)} unreadable, {match['verified_pairs']} verified pairs)")
+        sparse = workdir / "sparse"
+        georef_key = {"up": k_map, "geo": file_sha1(options.geo), "gcp": file_sha1(options.gcp),
+                      "gps": {n: (by_name[n].lat, by_name[n].lon, by_name[n].alt) for n in registered},
+                      "scale_from": options.scale_from, "thr": (options.gps_threshold, options.gcp_threshold)}
+        georef_warnings: list[str] = []
+        k_geo, georef = stages.run("georef", georef_key, [sparse],
+                                   lambda: {**_georeference(sfm, sparse, by_name, geo_positions, options,
+                                                            georef_warnings), "warnings": georef_warnings})  # fmt: skip
+        warnings.extend(georef.get("warnings", []))
+        unscaled = bool(georef["unscaled"])
+        geo = GeoOrigin.from_json(json.dumps(georef["geo"]), str(sparse)) if georef.get("geo") else None
+        report["georef"] = {k: v for k, v in georef.items() if k != "warnings"}
+        report["unscaled"] = unscaled
+        save()
+        result = ReconstructionResult(workdir, report, registered, dict(sorted(rejected.items())), unscaled, geo, None,
+                                      warnings)  # fmt: skip
+        if dense_mode == "off":
+            return result
+        if len(registered) < 2:
+            raise InputError(
+                f"{image_dir}: dense reconstruction needs 2 or more registered images, got {len(registered)}"
+            )
+        dense = workdir / "dense"
+        size = choose_dense_size(options, georef.get("gsd", {}), unscaled)
+        k_und, und = stages.run("undistort", {"up": k_geo, "size": size}, [dense / "sparse", dense / "images"],
+                                lambda: _undistort(sparse, image_dir, dense, size))  # fmt: skip
+        report["dense"] = {"size": und["camera"], "mode": dense_mode}
+        stereo_key = {"up": k_und, "mode": dense_mode, "mvs": options.mvs.to_dict() if dense_mode == "cpu" else None}
+        k_st, stereo = stages.run("stereo", stereo_key, [dense / "stereo" / "depth_maps"],
+                                  lambda: _stereo(dense, dense_mode, options, _hash(stereo_key), progress))  # fmt: skip
+        report["dense"]["stereo"] = {k: v for k, v in stereo.items() if k != "views"}
+        meta = {"stage": "reconstruct", "unscaled": unscaled, "georef": georef.get("source"),
+                "registered": len(registered)}  # fmt: skip
+        fusion_key = {"up": k_st, "geo": georef.get("geo"), "meta": meta,
+                      "opts": [options.fusion_min_pixels, options.fusion_max_reproj_error,
+                               options.fusion_max_depth_error,
+                               options.fusion_max_normal_error]}  # fmt: skip
+        _, fused = stages.run("fusion", fusion_key, [dense / "fused.ply"], lambda: _fuse(dense, options, geo, meta))
+        report["dense"]["points"] = fused["points"]
+        save()
+        result.fused = dense / "fused.ply"
         return result
-    if len(registered) < 2:
-        raise InputError(f"{image_dir}: dense reconstruction needs 2 or more registered images, got {len(registered)}")
-    dense = workdir / "dense"
-    size = choose_dense_size(options, georef.get("gsd", {}), unscaled)
-    k_und, und = stages.run("undistort", {"up": k_geo, "size": size}, [dense / "sparse", dense / "images"],
-                            lambda: _undistort(sparse, image_dir, dense, size))  # fmt: skip
-    report["dense"] = {"size": und["camera"], "mode": dense_mode}
-    stereo_key = {"up": k_und, "mode": dense_mode, "mvs": options.mvs.to_dict() if dense_mode == "cpu" else None}
-    k_st, stereo = stages.run("stereo", stereo_key, [dense / "stereo" / "depth_maps"],
-                              lambda: _stereo(dense, dense_mode, options, _hash(stereo_key), progress))  # fmt: skip
-    report["dense"]["stereo"] = {k: v for k, v in stereo.items() if k != "views"}
-    meta = {"stage": "reconstruct", "unscaled": unscaled, "georef": georef.get("source"),
-            "registered": len(registered)}  # fmt: skip
-    fusion_key = {"up": k_st, "geo": georef.get("geo"), "meta": meta,
-                  "opts": [options.fusion_min_pixels, options.fusion_max_reproj_error, options.fusion_max_depth_error,
-                           options.fusion_max_normal_error]}  # fmt: skip
-    _, fused = stages.run("fusion", fusion_key, [dense / "fused.ply"], lambda: _fuse(dense, options, geo, meta))
-    report["dense"]["points"] = fused["points"]
-    save()
-    result.fused = dense / "fused.ply"
-    return result
+
+    finally:
+        stages.close()
 
 
 def with_options(options: ReconstructOptions, **changes: object) -> ReconstructOptions:

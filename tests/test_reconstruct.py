@@ -1,0 +1,390 @@
+"""Reconstruction on real drone images: 8 of the 18 Brighton Beach images (three flight lines), at
+800 px for speed, plus two broken files; dense points compared with OpenDroneMap's model.laz.
+
+Brighton Beach has no true camera poses: the checks are what the data gives, the camera centres
+against their own GPS fixes (DJI GPS: decimetres between shots), distances between cameras
+against GPS distances (scale), and the dense cloud against an independent reconstruction.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from debris_twin import cli
+from debris_twin.cloudcompare import compare_clouds, to_epsg
+from debris_twin.errors import InputError
+from debris_twin.georef import LocalFrame, utm_from_geodetic
+from debris_twin.images import scan_images
+from debris_twin.mvs import read_colmap_array
+from debris_twin.plyio import PointCloud, read_ply, write_ply
+from debris_twin.project import read_depth_map
+from debris_twin.reconstruct import ReconstructOptions, focal_prior, reconstruct, with_options
+
+
+def _brighton() -> Path | None:
+    here = Path(__file__).resolve().parents[1]
+    for base in (here.parent / "shared", Path("/work/shared")):
+        d = base / "data" / "brighton_beach"
+        if (d / "images").is_dir():
+            return d
+    return None
+
+
+BRIGHTON = _brighton()
+pytestmark = pytest.mark.skipif(BRIGHTON is None, reason="shared/data/brighton_beach is not here")
+SUBSET = ["DJI_0019.JPG", "DJI_0020.JPG", "DJI_0021.JPG", "DJI_0026.JPG", "DJI_0027.JPG", "DJI_0028.JPG",
+          "DJI_0032.JPG", "DJI_0033.JPG"]  # fmt: skip
+FAST = with_options(ReconstructOptions(), max_image_size=800, dense_size=800)
+
+
+@pytest.fixture(scope="module")
+def survey(tmp_path_factory):
+    images = tmp_path_factory.mktemp("brighton") / "images"
+    images.mkdir()
+    for name in SUBSET:
+        shutil.copyfile(BRIGHTON / "images" / name, images / name)
+    data = (BRIGHTON / "images" / "DJI_0022.JPG").read_bytes()
+    (images / "DJI_9998.JPG").write_bytes(data[: len(data) // 3])  # truncated in transit
+    (images / "notes.jpg").write_text("not an image")
+    work = images.parent / "work"
+    result = reconstruct(images, work, FAST)
+    return images, work, result
+
+
+def test_every_image_registered_and_broken_files_listed(survey):
+    _, work, result = survey
+    assert result.registered == SUBSET
+    assert set(result.rejected) == {"DJI_9998.JPG", "notes.jpg"}
+    assert "not a readable image" in result.rejected["DJI_9998.JPG"]
+    report = json.loads((work / "reconstruction.json").read_text())
+    assert report["registered"] == SUBSET
+    assert report["rejected"] == result.rejected
+    assert report["images"] == {"found": 10, "usable": 8}
+    assert report["sfm"]["mean_reprojection_error_px"] < 1.0
+    for stage in ("features", "matches", "mapping", "georef", "undistort", "stereo", "fusion"):
+        assert report["stages"][stage]["seconds"] >= 0 and report["stages"][stage]["peak_rss_mb"] > 50
+    assert report["versions"]["pycolmap"]
+
+
+def test_camera_centres_match_gps_and_scale(survey):
+    images, work, result = survey
+    from debris_twin.cameras import read_model
+
+    views = {v.name: v for v in read_model(work / "sparse")}
+    infos = {im.name: im for im in scan_images(images)[0]}
+    frame = LocalFrame.from_geo_origin(result.geo)
+    gps = {n: frame.enu_from_geodetic(np.array([infos[n].lat]), np.array([infos[n].lon]),
+                                      np.array([infos[n].alt]))[0] for n in SUBSET}  # fmt: skip
+    err = np.array([np.linalg.norm(views[n].center - gps[n]) for n in SUBSET])
+    assert err.max() < 1.5, err  # consumer GPS; the fit uses every image (no outliers here)
+    assert result.report["georef"]["inliers"] == 8
+    # Scale: camera-to-camera distances against GPS distances, over 15-70 m baselines.
+    names = list(SUBSET)
+    d_model = np.array([np.linalg.norm(views[a].center - views[b].center) for a in names for b in names if a < b])
+    d_gps = np.array([np.linalg.norm(gps[a] - gps[b]) for a in names for b in names if a < b])
+    ratio = np.sum(d_model * d_gps) / np.sum(d_gps * d_gps)
+    assert abs(ratio - 1) < 0.01, ratio
+    # The origin is near the cameras and stored with the outputs.
+    assert abs(result.geo.lat - 46.8426) < 0.001 and abs(result.geo.lon + 91.9944) < 0.001
+    origin = json.loads((work / "sparse" / "geo_origin.json").read_text())
+    assert origin["geo"]["lat"] == result.geo.lat and origin["unscaled"] is False
+
+
+def test_focal_length_held_at_exif(survey):
+    _, work, result = survey
+    infos = scan_images(survey[0])[0]
+    f = focal_prior(infos)
+    assert f == pytest.approx(20 / 36 * 1600)  # 20 mm equivalent on the 1600 px side
+    cam = result.report["sfm"]["cameras"]["1"]
+    assert cam["model"] == "RADIAL" and cam["params"][0] == pytest.approx(f)
+
+
+def test_fused_cloud_format_and_depth_maps(survey):
+    _, work, result = survey
+    cloud = read_ply(work / "dense" / "fused.ply")
+    assert cloud.names == ("x", "y", "z", "red", "green", "blue")
+    assert cloud.points.dtype["x"] == np.float64 and cloud.points.dtype["red"] == np.uint8
+    assert cloud.geo == result.geo and cloud.meta["unscaled"] is False
+    assert len(cloud) > 30_000
+    z = cloud.xyz[:, 2]
+    # Cameras fly about 40 m above the park; almost every point is ground, cars, low vegetation.
+    assert -45 < np.median(z) < -35
+    from debris_twin.cameras import read_model
+
+    for view in read_model(work / "dense" / "sparse"):
+        depth = read_depth_map(work / "dense" / "depth_maps" / f"{view.name}.geometric.bin")
+        assert depth.shape == (view.camera.height, view.camera.width)
+        assert 0.1 < np.mean(depth > 0) < 1
+        assert 30 < np.median(depth[depth > 0]) < 50
+        normals = read_colmap_array(work / "dense" / "stereo" / "normal_maps" / f"{view.name}.geometric.bin")
+        assert normals.shape == depth.shape + (3,)
+        n = normals[depth > 0]
+        assert np.allclose(np.linalg.norm(n, axis=1), 1, atol=1e-3)
+        assert np.median(n[:, 2]) < -0.9  # ground faces the (nadir) camera
+
+
+def test_dense_cloud_against_opendronemap(survey):
+    pytest.importorskip("laspy")
+    from debris_twin.lasio import las_to_cloud
+
+    _, work, result = survey
+    ref = las_to_cloud(BRIGHTON / "model.laz")
+    assert ref.geo.epsg == 32615 and len(ref) == 940_393
+    cloud = read_ply(work / "dense" / "fused.ply")
+    ours = to_epsg(cloud.xyz, cloud.geo, 32615)
+    reference = to_epsg(ref.xyz, ref.geo, 32615)
+    cmp = compare_clouds(ours, reference)
+    # Before any alignment: both are placed by the same GPS, so they agree to GPS quality.
+    assert np.linalg.norm(cmp.mean_offset[:2]) < 1.0, cmp.mean_offset
+    assert abs(cmp.mean_offset[2]) < 1.5, cmp.mean_offset
+    assert cmp.median_after < 0.15, cmp.median_after
+    assert cmp.icp_rotation_deg < 1.5
+    assert cmp.coverage > 0.3
+
+
+def test_rerun_skips_unchanged_stages(survey):
+    images, work, _ = survey
+    fused = work / "dense" / "fused.ply"
+    before = fused.stat().st_mtime_ns
+    result = reconstruct(images, work, FAST)
+    assert all(s["skipped"] for s in result.report["stages"].values())
+    assert fused.stat().st_mtime_ns == before
+    # A fusion setting changes only the fusion.
+    result = reconstruct(images, work, with_options(FAST, fusion_min_pixels=4))
+    skipped = {k: v["skipped"] for k, v in result.report["stages"].items()}
+    assert skipped == {"features": True, "matches": True, "mapping": True, "georef": True, "undistort": True,
+                       "stereo": True, "fusion": False}  # fmt: skip
+    n4 = result.report["dense"]["points"]
+    result = reconstruct(images, work, FAST)
+    assert result.report["dense"]["points"] > n4
+
+
+def test_control_points_override_gps(survey, tmp_path):
+    """GCPs made from the reconstruction itself, shifted by a known offset: the aligned cameras move by it."""
+    images, work, _ = survey
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(work / "sparse"))
+    frame = LocalFrame.from_geo_origin(json_geo(work))
+    shift = np.array([2.0, -1.0, 0.5])
+    lines = ["EPSG:32615"]
+    pids = sorted((p for p in rec.points3D if rec.points3D[p].track.length() >= 4),
+                  key=lambda p: -rec.points3D[p].track.length())  # fmt: skip
+    chosen = []
+    for pid in pids:
+        xyz = rec.points3D[pid].xyz
+        if all(np.linalg.norm(xyz[:2] - c[:2]) > 8 for c in chosen):
+            chosen.append(xyz)
+            lat, lon, h = frame.geodetic_from_enu((xyz + shift)[None])
+            e, n = utm_from_geodetic(lat, lon, 15, False)
+            for el in rec.points3D[pid].track.elements:
+                im = rec.images[el.image_id]
+                x, y = im.points2D[el.point2D_idx].xy
+                lines.append(f"{e[0]:.3f} {n[0]:.3f} {h[0]:.3f} {x:.2f} {y:.2f} {im.name} gcp{len(chosen)}")
+        if len(chosen) == 5:
+            break
+    assert len(chosen) == 5
+    (tmp_path / "gcp_list.txt").write_text("\n".join(lines) + "\n")
+    copy = tmp_path / "work"
+    shutil.copytree(work, copy, ignore=shutil.ignore_patterns("dense"))
+    result = reconstruct(images, copy, with_options(FAST, gcp=str(tmp_path / "gcp_list.txt"), dense="off"))
+    g = result.report["georef"]
+    assert g["source"] == "gcp" and all(p["inlier"] for p in g["points"].values())
+    assert g["rms_m"] < 0.05
+    from debris_twin.cameras import read_model
+
+    old = {v.name: v.center for v in read_model(work / "sparse")}
+    new_frame = LocalFrame.from_geo_origin(result.geo)
+    for v in read_model(copy / "sparse"):
+        a = np.column_stack(utm_from_geodetic(*frame.geodetic_from_enu(old[v.name][None])[:2], 15, False))
+        b = np.column_stack(utm_from_geodetic(*new_frame.geodetic_from_enu(v.center[None])[:2], 15, False))
+        assert np.allclose(b - a, shift[:2], atol=0.1), (b - a, v.name)
+
+
+def json_geo(work: Path):
+    from debris_twin.plyio import GeoOrigin
+
+    return GeoOrigin(**json.loads((work / "sparse" / "geo_origin.json").read_text())["geo"])
+
+
+def test_import_reconstruction_georeferences_a_model(survey, tmp_path):
+    images, work, result = survey
+    code = _main(["import-reconstruction", str(work / "sfm"), "--images", str(images), "-o", str(tmp_path / "imp")])
+    assert code == 0
+    report = json.loads((tmp_path / "imp" / "reconstruction.json").read_text())
+    assert report["georef"]["source"] == "exif" and report["unscaled"] is False
+    assert report["georef"]["rms_m"] == pytest.approx(result.report["georef"]["rms_m"], abs=1e-3)
+    # An already georeferenced cloud keeps its origin.
+    code = _main(["import-reconstruction", str(work / "sparse"), "--cloud", str(work / "dense" / "fused.ply"),
+                  "-o", str(tmp_path / "imp2")])  # fmt: skip
+    assert code == 0
+    cloud = read_ply(tmp_path / "imp2" / "dense" / "fused.ply")
+    assert cloud.geo == result.geo and not cloud.meta["unscaled"]
+    assert len(cloud) == len(read_ply(work / "dense" / "fused.ply"))
+    # Nothing to place it by (a plain COLMAP fused.ply in the model frame): unscaled, which measure refuses.
+    plain = read_ply(work / "dense" / "fused.ply")
+    write_ply(tmp_path / "plain.ply", PointCloud(plain.points, None, {}))
+    code = _main(["import-reconstruction", str(work / "sfm"), "--cloud", str(tmp_path / "plain.ply"),
+                  "-o", str(tmp_path / "imp3")])  # fmt: skip
+    assert code == 0
+    assert read_ply(tmp_path / "imp3" / "dense" / "fused.ply").meta["unscaled"] is True
+
+
+# --- Without GPS ----------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def no_gps(tmp_path_factory):
+    images = tmp_path_factory.mktemp("nogps") / "images"
+    images.mkdir()
+    from PIL import ExifTags
+
+    exif = Image.Exif()  # the camera's EXIF without the GPS
+    exif[271], exif[272] = "DJI", "FC300S"
+    exif.get_ifd(ExifTags.IFD.Exif).update({37386: 3.61, 41989: 20})
+    for name in SUBSET[:6]:
+        with Image.open(BRIGHTON / "images" / name) as im:
+            im.resize((800, 450), Image.LANCZOS).save(images / name, quality=92, exif=exif)
+    work = images.parent / "work"
+    result = reconstruct(images, work, with_options(FAST, dense_size=400))
+    return images, work, result
+
+
+def test_without_gps_unscaled_and_measure_refuses(no_gps):
+    from debris_twin.measure import validate_labelled
+    from debris_twin.tables import load_classes
+
+    _, work, result = no_gps
+    assert len(result.registered) == 6 and result.unscaled and result.geo is None
+    assert any("not metric" in w for w in result.warnings)
+    cloud = read_ply(work / "dense" / "fused.ply")
+    assert cloud.meta["unscaled"] is True and cloud.geo is None and len(cloud) > 1000
+    labelled = cloud.with_fields(**{"class": np.zeros(len(cloud), np.uint8)})
+    with pytest.raises(InputError, match="not metric"):
+        validate_labelled(labelled, load_classes(None), "fused.ply")
+
+
+def test_scale_from_two_points(no_gps):
+    images, work, result = no_gps
+    from debris_twin.cameras import read_model
+
+    views = {v.name: v for v in read_model(work / "sparse")}
+    a, b = views[SUBSET[0]].center, views[SUBSET[2]].center  # GPS says these are 27.2 m apart
+    scaled = reconstruct(images, work, with_options(FAST, dense_size=400, scale_from=(*a, *b, 27.2)))
+    skipped = {k: v["skipped"] for k, v in scaled.report["stages"].items()}
+    assert skipped["mapping"] and not skipped["georef"]
+    assert not scaled.unscaled and scaled.geo is None
+    new = {v.name: v for v in read_model(work / "sparse")}
+    assert np.linalg.norm(new[SUBSET[0]].center - new[SUBSET[2]].center) == pytest.approx(27.2, rel=1e-6)
+    cloud = read_ply(work / "dense" / "fused.ply")
+    assert cloud.meta["unscaled"] is False
+    # The dense cloud grew with the cameras: its depth below them is now metres (about 40 m).
+    cz = np.median([v.center[2] for v in new.values()])
+    assert 25 < abs(np.median(cloud.xyz[:, 2]) - cz) < 60
+
+
+# --- Bad input ------------------------------------------------------------------------------------
+
+
+def _main(argv):
+    """The CLI as users run it, with this stage's subcommands (until cli.COMMAND_MODULES lists them)."""
+    modules = cli.COMMAND_MODULES
+    if "cli_reconstruct" not in modules:
+        cli.COMMAND_MODULES = (*modules, "cli_reconstruct")
+    try:
+        return cli.main(argv)
+    finally:
+        cli.COMMAND_MODULES = modules
+
+
+def _fails(capsys, argv, expected):
+    code = _main(argv)
+    err = capsys.readouterr().err.strip()
+    assert code == 2, err
+    assert len(err.splitlines()) == 1, err
+    assert expected in err, err
+    assert "Traceback" not in err
+
+
+def test_empty_folder(tmp_path, capsys):
+    (tmp_path / "images").mkdir()
+    _fails(capsys, ["reconstruct", str(tmp_path / "images"), "-o", str(tmp_path / "w")], "no images")
+    _fails(capsys, ["reconstruct", str(tmp_path / "missing"), "-o", str(tmp_path / "w")], "no such image folder")
+
+
+def test_too_few_images(tmp_path, capsys):
+    d = tmp_path / "images"
+    d.mkdir()
+    shutil.copyfile(BRIGHTON / "images" / SUBSET[0], d / "a.jpg")
+    shutil.copyfile(BRIGHTON / "images" / SUBSET[1], d / "b.jpg")
+    (d / "c.jpg").write_bytes(b"\xff\xd8\xff\xe0 broken")
+    _fails(capsys, ["reconstruct", str(d), "-o", str(tmp_path / "w")], "2 usable image(s), at least 3 needed")
+    err_file = "c.jpg"
+    code = _main(["reconstruct", str(d), "-o", str(tmp_path / "w")])
+    assert code == 2 and err_file in capsys.readouterr().err
+
+
+def test_mixed_cameras(tmp_path, capsys):
+    d = tmp_path / "images"
+    d.mkdir()
+    for name in SUBSET[:3]:
+        shutil.copyfile(BRIGHTON / "images" / name, d / name)
+    with Image.open(BRIGHTON / "images" / SUBSET[3]) as im:
+        im.resize((1200, 900)).save(d / "phone.jpg")
+    _fails(capsys, ["reconstruct", str(d), "-o", str(tmp_path / "w")], "images from 2 different cameras")
+
+
+def test_no_overlap(tmp_path, capsys):
+    d = tmp_path / "images"
+    d.mkdir()
+    rng = np.random.default_rng(1)
+    for k in range(3):
+        # Unrelated textures: plenty of features, no two images of the same scene.
+        noise = rng.random((60, 80)).astype(np.float32)
+        img = Image.fromarray((noise * 255).astype(np.uint8)).resize((640, 480), Image.BICUBIC)
+        img.convert("RGB").save(d / f"{k}.jpg", quality=95)
+    _fails(capsys, ["reconstruct", str(d), "-o", str(tmp_path / "w"), "--dense", "off", "--no-progress"],
+           "do not overlap")  # fmt: skip
+
+
+def test_nothing_registered(tmp_path, capsys):
+    d = tmp_path / "images"
+    d.mkdir()
+    # Three copies of one photograph match perfectly but have no baseline: nothing can be triangulated.
+    with Image.open(BRIGHTON / "images" / SUBSET[0]) as im:
+        small = im.resize((800, 450))
+        for k in range(3):
+            small.save(d / f"{k}.jpg", quality=95)
+    code = _main(["reconstruct", str(d), "-o", str(tmp_path / "w"), "--dense", "off", "--no-progress"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1, err
+    assert "nothing registered: 0 of 3" in err or "do not overlap" in err, err
+
+
+def test_dense_cuda_without_cuda(tmp_path, capsys):
+    import pycolmap
+
+    if pycolmap.has_cuda:
+        pytest.skip("pycolmap has CUDA here")
+    (tmp_path / "images").mkdir()
+    _fails(capsys, ["reconstruct", str(tmp_path / "images"), "-o", str(tmp_path / "w"), "--dense", "cuda"],
+           "needs pycolmap built with CUDA")  # fmt: skip
+
+
+def test_bad_sidecars(tmp_path, capsys):
+    d = tmp_path / "images"
+    d.mkdir()
+    geo = tmp_path / "geo.txt"
+    geo.write_text("EPSG:3857\nDJI_0019.JPG 1 2 3\n")
+    _fails(capsys, ["reconstruct", str(d), "-o", str(tmp_path / "w"), "--geo", str(geo)], "EPSG:3857 is not supported")
+    gcp = tmp_path / "gcp.txt"
+    gcp.write_text("EPSG:4326\n-91.99 46.84 150 10 20\n")
+    _fails(capsys, ["reconstruct", str(d), "-o", str(tmp_path / "w"), "--gcp", str(gcp)], "expected 'geo_x geo_y")
+    _fails(capsys, ["reconstruct", str(d), "-o", str(tmp_path / "w"), "--scale-from", "0", "0", "0", "0", "0", "0",
+                    "5"], "the two points must differ")  # fmt: skip
