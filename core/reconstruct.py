@@ -587,7 +587,8 @@ def choose_dense_size(options: ReconstructOptions, gsd: dict, unscaled: bool) ->
         return min(options.dense_size, full)
     if unscaled or not gsd.get("per_pixel"):
         return min(full, 1600)
-    scale = min(1.0, (options.target_grid / 2.0) / float(gsd["per_pixel"]))
+    # A coarser GSD than the aim cannot be helped (full size); a finer one is reduced to the aim.
+    scale = min(1.0, float(gsd["per_pixel"]) / (options.target_grid / 2.0))
     return int(max(min(full, 400), round(full * scale)))
 
 

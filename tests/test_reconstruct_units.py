@@ -1,0 +1,304 @@
+"""Pieces of the reconstruction with exact answers: geodesy, robust similarity, sidecar files,
+COLMAP array files, and the plane-sweep stereo on a rendered scene with known depth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from PIL import ExifTags, Image
+
+from debris_twin.cameras import look_at
+from debris_twin.errors import InputError
+from debris_twin.georef import (
+    WGS84_A,
+    WGS84_E2,
+    LocalFrame,
+    Similarity,
+    ecef_from_geodetic,
+    geodetic_from_ecef,
+    geodetic_from_utm,
+    parse_crs,
+    ransac_similarity,
+    read_gcp_file,
+    read_geo_txt,
+    triangulate_rays,
+    utm_from_geodetic,
+)
+from debris_twin.images import ImageInfo, read_image_info
+from debris_twin.mvs import (
+    DenseView,
+    MvsOptions,
+    consistency_filter,
+    normals_from_depth,
+    read_colmap_array,
+    sweep_view,
+    write_colmap_array,
+)
+from debris_twin.project import read_depth_map
+from debris_twin.reconstruct import ReconstructOptions, choose_dense_size, focal_prior
+
+# --- Geodesy ---------------------------------------------------------------------------------------
+
+
+def test_ecef_round_trip_and_known_values():
+    lat = np.array([0.0, 45.0, -33.9, 89.99, 46.84])
+    lon = np.array([0.0, 90.0, 18.4, -120.0, -91.99])
+    h = np.array([0.0, 1000.0, -20.0, 5.0, 198.3])
+    xyz = ecef_from_geodetic(lat, lon, h)
+    assert xyz[0] == pytest.approx([WGS84_A, 0, 0])
+    assert xyz[1][0] == pytest.approx(0, abs=1e-6)
+    la, lo, hh = geodetic_from_ecef(xyz)
+    assert np.allclose(la, lat, atol=1e-10) and np.allclose(lo, lon, atol=1e-10) and np.allclose(hh, h, atol=1e-5)
+
+
+def test_enu_frame():
+    frame = LocalFrame(46.84, -91.99, 190.0)
+    # 1/1000 degree north is about 111 m; the tangent plane falls below the ellipsoid as r^2 / 2R.
+    enu = frame.enu_from_geodetic(np.array([46.841]), np.array([-91.99]), np.array([190.0]))[0]
+    assert enu[0] == pytest.approx(0, abs=1e-6) and enu[1] == pytest.approx(111.16, abs=0.05)
+    assert enu[2] == pytest.approx(-enu[1] ** 2 / (2 * 6.37e6), rel=0.01)
+    pts = np.random.default_rng(0).uniform(-500, 500, (100, 3))
+    back = frame.enu_from_geodetic(*frame.geodetic_from_enu(pts))
+    assert np.allclose(back, pts, atol=1e-6)
+
+
+def test_utm_against_meridian_arc_and_round_trip():
+    from scipy.integrate import quad
+
+    # On the central meridian, northing is k0 times the meridian arc, integrated here independently.
+    for lat in (10.0, 46.84, 70.0):
+        arc = quad(lambda p: WGS84_A * (1 - WGS84_E2) / (1 - WGS84_E2 * np.sin(p) ** 2) ** 1.5, 0, np.radians(lat))[0]
+        e, n = utm_from_geodetic(np.array([lat]), np.array([-93.0]), 15, False)
+        assert e[0] == pytest.approx(500000.0, abs=1e-6)
+        assert n[0] == pytest.approx(0.9996 * arc, abs=1e-3)
+    # Grid convergence at Brighton Beach: about (lon - lon0) sin(lat) = 0.733 deg.
+    e0, n0 = utm_from_geodetic(np.array([46.8426]), np.array([-91.9946]), 15, False)
+    e1, n1 = utm_from_geodetic(np.array([46.8436]), np.array([-91.9946]), 15, False)
+    assert np.degrees(np.arctan2(e1 - e0, n1 - n0))[0] == pytest.approx(-0.7334, abs=1e-3)
+    rng = np.random.default_rng(1)
+    lat, lon = rng.uniform(-80, 84, 500), rng.uniform(-96, -90, 500)
+    south = lat < 0
+    for s in (False, True):
+        e, n = utm_from_geodetic(lat[south == s], lon[south == s], 15, s)
+        la, lo = geodetic_from_utm(e, n, 15, s)
+        assert np.allclose(la, lat[south == s], atol=1e-9) and np.allclose(lo, lon[south == s], atol=1e-9)
+
+
+# --- Similarity ------------------------------------------------------------------------------------
+
+
+def _random_similarity(rng):
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    if np.linalg.det(q) < 0:
+        q[:, 0] *= -1
+    return Similarity(float(rng.uniform(0.1, 10)), q, rng.normal(size=3) * 100)
+
+
+def test_ransac_similarity_ignores_bad_gps():
+    rng = np.random.default_rng(2)
+    truth = _random_similarity(rng)
+    src = rng.uniform(-5, 5, (25, 3))
+    dst = truth.apply(src) + rng.normal(scale=0.05, size=(25, 3))
+    bad = [3, 7, 11, 19]
+    dst[bad] += np.array([30.0, -20.0, 10.0])
+    sim, mask = ransac_similarity(src, dst, threshold=1.0)
+    assert not mask[bad].any() and mask.sum() == 21
+    assert sim.scale == pytest.approx(truth.scale, rel=0.01)
+    assert np.allclose(sim.R, truth.R, atol=0.01)
+    with pytest.raises(InputError, match="collinear"):
+        line = np.outer(np.arange(6.0), [1.0, 2.0, 0.5])
+        ransac_similarity(line, line * 2, threshold=1.0)
+
+
+def test_triangulate_rays():
+    point = np.array([3.0, -2.0, 1.0])
+    centers = np.array([[0, 0, 40.0], [10, 0, 40], [0, 10, 41]])
+    point_est, angle = triangulate_rays(centers, point - centers)
+    assert np.allclose(point_est, point) and angle > 10
+
+
+# --- Sidecar files ---------------------------------------------------------------------------------
+
+
+def test_crs_lines():
+    assert parse_crs("EPSG:4326", "f").epsg == 4326
+    assert parse_crs("epsg:32615", "f").utm == (15, False)
+    assert parse_crs("WGS84 UTM 33S", "f").epsg == 32733
+    assert parse_crs("+proj=utm +zone=15 +datum=WGS84 +units=m +no_defs", "f").epsg == 32615
+    with pytest.raises(InputError, match="first line must name the CRS"):
+        parse_crs("DJI_0001.JPG 1 2 3", "geo.txt")
+
+
+def test_geo_txt(tmp_path):
+    p = tmp_path / "geo.txt"
+    p.write_text("EPSG:4326\n# comment\nDJI_0018.JPG -91.9945599 46.8426071 198.309 0 0 0 2 3\nb.jpg -91.99 46.84\n")
+    geo = read_geo_txt(p)
+    assert geo["DJI_0018.JPG"].lat == pytest.approx(46.8426071) and geo["DJI_0018.JPG"].alt == 198.309
+    assert geo["b.jpg"].alt is None
+    e, n = utm_from_geodetic(np.array([46.8426071]), np.array([-91.9945599]), 15, False)
+    p.write_text(f"WGS84 UTM 15N\nDJI_0018.JPG {e[0]} {n[0]} 198.3\n")
+    assert read_geo_txt(p)["DJI_0018.JPG"].lon == pytest.approx(-91.9945599, abs=1e-9)
+    p.write_text("EPSG:4326\nx.jpg 46.84 -91.99 100\nbad.jpg 400 10 1\n")
+    with pytest.raises(InputError, match="out of range"):
+        read_geo_txt(p)
+
+
+def test_gcp_file(tmp_path):
+    p = tmp_path / "gcp_list.txt"
+    p.write_text("EPSG:32615\n576700 5188150 158.2 812.5 431 DJI_0020.JPG gcp1\n576700 5188150 158.2 300 200 b.JPG\n")
+    obs = read_gcp_file(p)
+    assert [o.image for o in obs] == ["DJI_0020.JPG", "b.JPG"]
+    assert obs[0].name == "gcp1" and obs[1].name == "576700,5188150,158.2"
+    assert obs[0].x == 812.5 and obs[0].alt == 158.2 and obs[0].lat == pytest.approx(46.842, abs=0.001)
+
+
+# --- Images ----------------------------------------------------------------------------------------
+
+
+def _jpeg_with_gps(path, lat_ref="S", lon_ref="E", alt_ref=1, orientation=1):
+    exif = Image.Exif()
+    exif[274] = orientation
+    gps = exif.get_ifd(ExifTags.IFD.GPSInfo)
+    gps.update({1: lat_ref, 2: (33.0, 54.0, 36.0), 3: lon_ref, 4: (18.0, 25.0, 12.0), 5: alt_ref, 6: 12.5})
+    Image.fromarray(np.random.default_rng(0).integers(0, 255, (96, 128, 3), dtype=np.uint8)).save(path, exif=exif)
+
+
+def test_exif_gps_signs(tmp_path):
+    _jpeg_with_gps(tmp_path / "a.jpg")
+    info = read_image_info(tmp_path / "a.jpg", "a.jpg")
+    assert info.lat == pytest.approx(-33.91) and info.lon == pytest.approx(18.42) and info.alt == -12.5
+    _jpeg_with_gps(tmp_path / "b.jpg", orientation=6)
+    with pytest.raises(ValueError, match="orientation 6"):
+        read_image_info(tmp_path / "b.jpg", "b.jpg")
+
+
+def _info(name, f35):
+    return ImageInfo(name, 1600, 900, "DJI", "FC300S", 3.61, f35, None, None, None, "x")
+
+
+def test_focal_prior_and_dense_size():
+    assert focal_prior([_info("a", 20.0), _info("b", 20.0)]) == pytest.approx(888.889)
+    assert focal_prior([_info("a", 20.0), _info("b", None)]) is None
+    opts = ReconstructOptions()
+    # 4 cm per pixel at full size against a 2.5 cm aim: full size, never larger.
+    assert choose_dense_size(opts, {"per_pixel": 0.04, "image_size": 1600}, False) == 1600
+    assert choose_dense_size(opts, {"per_pixel": 0.0125, "image_size": 4000}, False) == 2000
+    assert choose_dense_size(opts, {"per_pixel": 1.0, "image_size": 4000}, True) == 1600
+    assert choose_dense_size(ReconstructOptions(dense_size=640), {"per_pixel": 0.01, "image_size": 1600}, False) == 640
+
+
+# --- COLMAP arrays ---------------------------------------------------------------------------------
+
+
+def test_colmap_array_round_trip(tmp_path):
+    depth = np.random.default_rng(0).random((7, 5)).astype(np.float32)
+    write_colmap_array(tmp_path / "a.geometric.bin", depth)
+    assert (tmp_path / "a.geometric.bin").read_bytes().startswith(b"5&7&1&")
+    assert np.array_equal(read_colmap_array(tmp_path / "a.geometric.bin"), depth)
+    assert np.array_equal(read_depth_map(tmp_path / "a.geometric.bin"), depth)  # what project reads
+    normals = np.random.default_rng(1).random((7, 5, 3)).astype(np.float32)
+    write_colmap_array(tmp_path / "n.bin", normals)
+    raw = np.fromfile(tmp_path / "n.bin", dtype="<f4", offset=len(b"5&7&3&"))
+    assert np.array_equal(raw[:35].reshape(7, 5), normals[:, :, 0])  # one plane per channel, as COLMAP
+    assert np.array_equal(read_colmap_array(tmp_path / "n.bin"), normals)
+
+
+# --- Plane sweep on a rendered scene ---------------------------------------------------------------
+
+W, H, F = 320, 240, 300.0
+SLOPE = 0.1  # ground z = SLOPE * x: 5.7 degrees, not parallel to any image plane
+BOX = (-3.0, 3.0, -2.0, 2.0, 2.0)  # x0, x1, y0, y1, height above the ground
+
+
+def _surface_hit(center, rays):
+    """Depth along each ray (world directions, z = 1 in camera) to the ground or the top of the box."""
+    def plane_t(offset):
+        # points c + t d with z = SLOPE x + offset
+        denom = rays[:, 2] - SLOPE * rays[:, 0]
+        return (SLOPE * center[0] + offset - center[2]) / denom
+
+    t = plane_t(0.0)
+    tb = plane_t(BOX[4])
+    xb = center[0] + tb * rays[:, 0]
+    yb = center[1] + tb * rays[:, 1]
+    on_box = (xb > BOX[0]) & (xb < BOX[1]) & (yb > BOX[2]) & (yb < BOX[3]) & (tb > 0)
+    return np.where(on_box, tb, t)
+
+
+def _render(view, texture, extent):
+    import cv2
+
+    cols, rows = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    pix = np.stack([cols.ravel(), rows.ravel(), np.ones(W * H)], 1)
+    rays_cam = pix @ np.linalg.inv(view.K).T
+    rays = rays_cam @ view.R  # world directions with camera z = 1
+    t = _surface_hit(view.center, rays)
+    pts = view.center + t[:, None] * rays
+    n = texture.shape[0]
+    u = ((pts[:, 0] + extent) / (2 * extent) * n - 0.5).astype(np.float32).reshape(H, W)
+    v = ((pts[:, 1] + extent) / (2 * extent) * n - 0.5).astype(np.float32).reshape(H, W)
+    img = cv2.remap(texture, u, v, cv2.INTER_LINEAR)
+    return img, t.reshape(H, W)  # t is the depth: rays have z = 1 in the camera
+
+
+@pytest.fixture(scope="module")
+def scene():
+    import cv2
+
+    rng = np.random.default_rng(3)
+    texture = cv2.GaussianBlur(rng.random((1024, 1024)).astype(np.float32), (0, 0), 1.2)
+    texture = (texture - texture.min()) / np.ptp(texture)
+    K = np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1.0]])
+    views, images, depths = [], [], []
+    for cx, cy in [(0, 0), (5, 0), (-5, 0), (0, 5), (0, -5)]:
+        center = np.array([cx, cy, 25.0])
+        R, t = look_at(center, center - np.array([0, 0, 1.0]), up=(0, 1, 0))
+        v = DenseView(f"{cx}_{cy}.png", K, R, t, W, H, 12.0, 45.0)
+        img, depth = _render(v, texture, 40.0)
+        views.append(v)
+        images.append(img)
+        depths.append(depth)
+    views[0].sources = [1, 2, 3, 4]
+    for i in range(1, 5):
+        views[i].sources = [0] + [j for j in range(1, 5) if j != i][:3]
+    return views, images, depths
+
+
+def test_plane_sweep_recovers_depth(scene):
+    views, images, depths = scene
+    ref = views[0]
+    depth, score = sweep_view(ref, [views[j] for j in ref.sources], images[0], [images[j] for j in ref.sources],
+                              MvsOptions())  # fmt: skip
+    truth = depths[0]
+    ok = depth > 0
+    assert ok.mean() > 0.8
+    rel = np.abs(depth[ok] - truth[ok]) / truth[ok]
+    assert np.median(rel) < 0.002, np.median(rel)  # under 5 cm at 25 m
+    assert np.quantile(rel, 0.9) < 0.01
+    # The box top, 2 m above the ground, is found too (not smoothed into the ground).
+    top = np.abs(truth - _surface_hit(ref.center, np.array([[0.0, 0.0, -1.0]]))[0]) < 0.1
+    top_depth = np.median(depth[ok & top])
+    assert top_depth == pytest.approx(23.0, abs=0.1)
+    assert score[ok].mean() > 0.7
+
+
+def test_consistency_and_normals(scene):
+    views, images, depths = scene
+    photometric = {}
+    for i, v in enumerate(views):
+        photometric[i], _ = sweep_view(v, [views[j] for j in v.sources], images[i], [images[j] for j in v.sources],
+                                       MvsOptions())  # fmt: skip
+    noisy = photometric[0].copy()
+    noisy[100:120, 100:140] *= 1.1  # a mismatched patch no other view supports
+    photometric[0] = noisy
+    geometric = consistency_filter(0, views, photometric, MvsOptions(min_consistent=2))
+    assert (geometric[100:120, 100:140] == 0).all()
+    assert (geometric > 0).mean() > 0.6
+    normals = normals_from_depth(geometric, views[0].K)
+    n = normals[geometric > 0]
+    assert np.allclose(np.linalg.norm(n, axis=1), 1, atol=1e-4)
+    # Camera frame: x right = east, y down = south, z forward = down; the ground normal is
+    # (-SLOPE, 0, 1) in the world, so (-SLOPE, 0, -1) in the camera, normalised.
+    expect = np.array([-SLOPE, 0.0, -1.0]) / np.hypot(SLOPE, 1)
+    angle = np.degrees(np.arccos(np.clip(n @ expect, -1, 1)))
+    assert np.median(angle) < 3, np.median(angle)
