@@ -37,6 +37,7 @@ class DebrisClass:
     envelope_fill: float = 1.0
     force_coefficient: float = 1.0
     restraint_factor: float = 1.0
+    asprs_code: int = 1  # LAS classification code (ASPRS: 64-255 are user-definable)
 
     @property
     def is_debris(self) -> bool:
@@ -166,6 +167,11 @@ def load_classes(path: str | Path | None = None) -> ClassTable:
             fields["envelope_fill"] = _number(entry, "envelope_fill", where, positive=True, default=1.0)
             fields["force_coefficient"] = _number(entry, "force_coefficient", where, positive=True)
             fields["restraint_factor"] = _number(entry, "restraint_factor", where, positive=True, default=1.0)
+            code = entry.get("asprs_code", 63 + class_id)
+            if isinstance(code, bool) or not isinstance(code, int) or not 0 <= code <= 255 or code in (1, 2):
+                raise InputError(f"{where}: key 'asprs_code' must be an integer 0..255 other than 1 and 2 "
+                                 f"(unclassified, ground), got {code!r}")  # fmt: skip
+            fields["asprs_code"] = code
         classes.append(DebrisClass(**fields))
     ids = [c.id for c in classes]
     if len(set(ids)) != len(ids):

@@ -1,0 +1,190 @@
+"""Exports for the tools people already use: LAS/LAZ (PDAL, QGIS, CloudCompare) and GeoJSON (web maps).
+
+LAS 1.4, point format 7 (RGB), coordinates in the WGS84 UTM zone of the site (or the projected CRS
+the cloud came in), its WKT in the header. Classification: ASPRS 2 ground, 1 other background,
+debris classes at the table's `asprs_code` (user-definable codes 64 and up by default). Extra
+bytes: instance, confidence, volume and ke_cat1..ke_cat5 where the cloud has them.
+GeoJSON: one polygon per debris object (the convex hull of its points in plan) in WGS84 lon/lat,
+with class, volume, mass, energy per category and flight speed as properties.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+
+from .atomic import atomic_write
+from .errors import InputError
+from .georef import LocalFrame, geodetic_from_utm, utm_from_geodetic, utm_zone_of_epsg
+from .plyio import GeoOrigin, PointCloud
+from .tables import ClassTable
+
+ASPRS_UNCLASSIFIED = 1
+ASPRS_GROUND = 2
+EXTRA_FIELDS = ("instance", "confidence", "volume", "ke_cat1", "ke_cat2", "ke_cat3", "ke_cat4", "ke_cat5", "n_views")
+
+
+def utm_wkt(zone: int, south: bool) -> str:
+    """OGC WKT1 of WGS 84 / UTM zone N|S (EPSG 326zz / 327zz), as LAS 1.4 wants it."""
+    epsg = (32700 if south else 32600) + zone
+    return (
+        f'PROJCS["WGS 84 / UTM zone {zone}{"S" if south else "N"}",GEOGCS["WGS 84",DATUM["WGS_1984",'
+        'SPHEROID["WGS 84",6378137,298.257223563,AUTHORITY["EPSG","7030"]],AUTHORITY["EPSG","6326"]],'
+        'PRIMEM["Greenwich",0,AUTHORITY["EPSG","8901"]],UNIT["degree",0.0174532925199433,'
+        'AUTHORITY["EPSG","9122"]],AUTHORITY["EPSG","4326"]],PROJECTION["Transverse_Mercator"],'
+        f'PARAMETER["latitude_of_origin",0],PARAMETER["central_meridian",{6 * zone - 183}],'
+        f'PARAMETER["scale_factor",0.9996],PARAMETER["false_easting",500000],'
+        f'PARAMETER["false_northing",{10000000 if south else 0}],UNIT["metre",1,AUTHORITY["EPSG","9001"]],'
+        f'AXIS["Easting",EAST],AXIS["Northing",NORTH],AUTHORITY["EPSG","{epsg}"]]'
+    )
+
+
+def to_utm(geo: GeoOrigin | None, xyz: np.ndarray, where: str) -> tuple[np.ndarray, int, bool]:
+    """Local metres to (easting, northing, height) in a UTM zone: the cloud's own, or the origin's."""
+    if geo is None:
+        raise InputError(f"{where}: no geographic origin: the cloud cannot be placed on a map")
+    if geo.epsg is not None and geo.offset is not None:
+        utm = utm_zone_of_epsg(geo.epsg)
+        if utm is None:
+            raise InputError(f"{where}: EPSG {geo.epsg} is not a WGS84 UTM zone; only those are supported")
+        return xyz + np.asarray(geo.offset, np.float64), utm[0], utm[1]
+    frame = LocalFrame.from_geo_origin(geo)
+    lat, lon, h = frame.geodetic_from_enu(xyz)
+    zone = int(math.floor((frame.lon + 180.0) / 6.0)) % 60 + 1
+    south = frame.lat < 0
+    easting, northing = utm_from_geodetic(lat, lon, zone, south)
+    return np.column_stack([easting, northing, h]), zone, south
+
+
+def to_lon_lat(geo: GeoOrigin | None, xy: np.ndarray, where: str) -> np.ndarray:
+    """(N, 2) local metres in plan to WGS84 (lon, lat) degrees."""
+    xyz = np.column_stack([xy, np.zeros(len(xy))])
+    if geo is not None and geo.epsg is not None and geo.offset is not None:
+        utm = utm_zone_of_epsg(geo.epsg)
+        if utm is None:
+            raise InputError(f"{where}: EPSG {geo.epsg} is not a WGS84 UTM zone; only those are supported")
+        lat, lon = geodetic_from_utm(xy[:, 0] + geo.offset[0], xy[:, 1] + geo.offset[1], *utm)
+        return np.column_stack([lon, lat])
+    if geo is None:
+        raise InputError(f"{where}: no geographic origin: the objects cannot be placed on a map")
+    lat, lon, _ = LocalFrame.from_geo_origin(geo).geodetic_from_enu(xyz)
+    return np.column_stack([lon, lat])
+
+
+def ground_flags(xyz: np.ndarray, cls: np.ndarray, cell: float = 0.25, window_m: float = 4.0,
+                 tolerance: float = 0.25) -> np.ndarray:  # fmt: skip
+    """Background points on the bare ground, not on a container, vehicle or frame standing on it.
+
+    The ground surface is the lowest background point per cell, then the minimum over a window wider
+    than a container, on the site tilted level by its ground plane; points within `tolerance` of it
+    are ground (the progressive morphological filter of Zhang et al. 2003, in one step).
+    """
+    from scipy import ndimage
+
+    from .ground import fit_plane_ransac
+
+    flags = np.zeros(len(xyz), dtype=bool)
+    background = np.flatnonzero(cls == 0)
+    if len(background) < 3:
+        return flags
+    pts = xyz[background] - xyz[background].mean(axis=0)
+    plane = fit_plane_ransac(pts[:: max(1, len(pts) // 200000)], 0.3)
+    q = (pts - plane.point) @ plane.rotation_to_horizontal().T
+    ix = np.floor((q[:, 0] - q[:, 0].min()) / cell).astype(np.int64)
+    iy = np.floor((q[:, 1] - q[:, 1].min()) / cell).astype(np.int64)
+    lowest = np.full((iy.max() + 1, ix.max() + 1), np.inf)
+    np.minimum.at(lowest, (iy, ix), q[:, 2])
+    size = max(3, int(round(window_m / cell)) | 1)
+    surface = ndimage.minimum_filter(lowest, size=size, mode="nearest")
+    # Empty cells (inf) take their neighbourhood's surface.
+    surface = np.where(np.isfinite(surface), surface, np.nan)
+    flags[background] = q[:, 2] - surface[iy, ix] <= tolerance
+    return flags
+
+
+def write_las(path: str | os.PathLike[str], cloud: PointCloud, classes: ClassTable, where: str = "cloud") -> dict:
+    """LAS or LAZ (by the file's suffix) of a labelled, measured or risk cloud. Returns a summary."""
+    import laspy
+
+    path = Path(path)
+    if not cloud.has("class"):
+        raise InputError(f"{where}: vertex property 'class' is missing")
+    xyz = cloud.xyz
+    utm, zone, south = to_utm(cloud.geo, xyz, where)
+    cls = np.asarray(cloud.points["class"]).astype(np.int64)
+    codes = np.full(256, ASPRS_UNCLASSIFIED, dtype=np.uint8)
+    for c in classes.debris:
+        codes[c.id] = c.asprs_code
+    classification = codes[cls]
+    classification[ground_flags(xyz, cls)] = ASPRS_GROUND
+
+    header = laspy.LasHeader(point_format=7, version="1.4")
+    header.offsets = np.floor(utm.min(axis=0))
+    header.scales = np.array([0.001, 0.001, 0.001])
+    extras = [name for name in EXTRA_FIELDS if cloud.has(name)]
+    header.add_extra_dims([laspy.ExtraBytesParams(name=name, type=np.asarray(cloud.points[name]).dtype)
+                           for name in extras])  # fmt: skip
+    header.global_encoding.wkt = True
+    header.vlrs.append(laspy.vlrs.known.WktCoordinateSystemVlr(utm_wkt(zone, south)))
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = utm[:, 0], utm[:, 1], utm[:, 2]
+    if all(cloud.has(c) for c in ("red", "green", "blue")):
+        for c in ("red", "green", "blue"):
+            las[c] = np.asarray(cloud.points[c]).astype(np.uint16) * 257  # 8 to 16 bits, 255 -> 65535
+    las.classification = classification
+    for name in extras:
+        las[name] = np.asarray(cloud.points[name])
+    suffix = path.suffix.lower()
+    if suffix not in (".las", ".laz"):
+        raise InputError(f"{path}: an export must end in .las or .laz")
+    with atomic_write(path, "wb") as handle:
+        las.write(handle, do_compress=suffix == ".laz")
+    return {
+        "points": len(cloud),
+        "utm_zone": f"{zone}{'S' if south else 'N'}",
+        "epsg": (32700 if south else 32600) + zone,
+        "ground_points": int(np.count_nonzero(classification == ASPRS_GROUND)),
+    }
+
+
+def write_geojson(path: str | os.PathLike[str], rows: list[dict], cloud: PointCloud, where: str = "cloud") -> int:
+    """One WGS84 polygon per object of debris.csv, from its points' convex hull in plan."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    if not cloud.has("instance"):
+        raise InputError(f"{where}: no 'instance' property (run `debris-twin measure` first)")
+    instance = np.asarray(cloud.points["instance"])
+    xy = cloud.xyz[:, :2]
+    features = []
+    for row in rows:
+        pts = xy[instance == row["id"]]
+        if len(pts) < 3:
+            continue
+        try:
+            ring = pts[ConvexHull(pts).vertices]
+        except QhullError:
+            continue
+        lon_lat = to_lon_lat(cloud.geo, np.vstack([ring, ring[:1]]), where)
+        properties = {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in row.items()}
+        for key, value in list(properties.items()):
+            if isinstance(value, str) and key != "class":
+                try:
+                    properties[key] = float(value) if "." in value or "e" in value else int(value)
+                except ValueError:
+                    pass
+        properties["local_x_m"], properties["local_y_m"] = properties.pop("x"), properties.pop("y")
+        properties["local_z_m"] = properties.pop("z")
+        features.append({
+            "type": "Feature",
+            "geometry": {"type": "Polygon", "coordinates": [np.round(lon_lat, 9).tolist()]},
+            "properties": properties,
+        })  # fmt: skip
+    origin = json.loads(cloud.geo.to_json()) if cloud.geo else None
+    collection = {"type": "FeatureCollection", "features": features, "debris_twin": {"geographic_origin": origin}}
+    with atomic_write(path, "w") as handle:
+        json.dump(collection, handle, indent=1)
+    return len(features)
