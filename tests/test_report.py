@@ -1,0 +1,29 @@
+"""The HTML report is self-contained and ranks what to secure first."""
+
+import re
+import shutil
+from pathlib import Path
+
+from debris_twin.cli import main
+from debris_twin.debris_table import read_table
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_report_is_self_contained_and_ranked(tmp_path, capsys):
+    shutil.copy(ROOT / "scenes" / "demo_labelled.ply", tmp_path / "c.ply")
+    out = tmp_path / "out"
+    assert main(["measure", str(tmp_path / "c.ply"), "-o", str(out)]) == 0
+    assert main(["risk", str(out)]) == 0
+    assert main(["report", str(out)]) == 0
+    page = (out / "report.html").read_text()
+    # Nothing outside the file: every image is embedded.
+    assert not re.search(r"""(src|href)=['"](?!data:)""", page)
+    assert page.count("data:image/png;base64,") >= 6  # five heatmaps and the energy plot
+    rows = read_table(out / "debris.csv")
+    # The action list: earliest category to fly first, then the larger energy at category 3.
+    table = page.split("What to secure or remove")[1].split("</table>")[0]
+    ids = [int(m) for m in re.findall(r"<tr class='[a-z]*'><td>\d+</td><td>(\d+)</td>", table)]
+    expected = sorted(rows, key=lambda r: (int(r["flies_from_cat"]) or 99, -float(r["ke_cat3_J"])))
+    assert ids == [r["id"] for r in expected]
+    assert "Method and limits" in page and "Provenance" in page
