@@ -433,17 +433,20 @@ def consistency_filter(
             u = xs[..., 0] / xs[..., 2] - 0.5
             v = xs[..., 1] / xs[..., 2] - 0.5
         u[~(Xs[..., 2] > 0)] = -1e6
-        dsrc = cv2.remap(ds, u, v, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
-        # Back-project the source's own depth there and bring it into the reference view.
-        us, vs = np.floor(u) + 1.0, np.floor(v) + 1.0  # the centre of the sampled source pixel is (us, vs) - 0.5
-        ray = np.stack([us - 0.5, vs - 0.5, np.ones_like(us)], -1) @ np.linalg.inv(s.K).T.astype(np.float32)
+        # The source depth interpolated at the exact projection, so that the test measures disagreement
+        # in depth, not the rounding to the source's pixel grid (large where the source sees the area
+        # at another scale, as oblique views do). A sample touching an empty pixel does not count.
+        dsrc = cv2.remap(ds, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+        full = cv2.remap((ds > 0).astype(np.float32), u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                         borderValue=0.0) > 0.999  # fmt: skip
+        ray = np.stack([u + 0.5, v + 0.5, np.ones_like(u)], -1) @ np.linalg.inv(s.K).T.astype(np.float32)
         Xb = (ray * dsrc[..., None] - s.t.astype(np.float32)) @ s.R.astype(np.float32)
         Xr = Xb @ ref.R.T.astype(np.float32) + ref.t.astype(np.float32)
         xr = Xr @ ref.K.T.astype(np.float32)
         with np.errstate(divide="ignore", invalid="ignore"):
             err = np.hypot(xr[..., 0] / xr[..., 2] - cols, xr[..., 1] / xr[..., 2] - rows)
             rel = np.abs(Xr[..., 2] - d) / d
-        good = (dsrc > 0) & (d > 0) & (err <= options.max_reproj_px) & (rel <= options.max_rel_depth)
+        good = full & (d > 0) & (err <= options.max_reproj_px) & (rel <= options.max_rel_depth)
         count += good
     return np.where(count >= options.min_consistent, d, 0.0).astype(np.float32)
 

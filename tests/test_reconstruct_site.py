@@ -1,0 +1,139 @@
+"""Reconstruction of the shipped rendered jobsite (scenes/demo: 30 views of 800 x 600, 2.8 cm GSD, GPS
+with 0.5 m noise per axis in geo.txt), checked against its true cameras and surfaces.
+
+Ground control points are made the way a surveyor's targets are: true ground positions, seen where
+the true cameras see them. With them the camera centres and scale meet the tight bounds; with the
+noisy GPS alone they cannot (30 fixes with 0.5 m noise over a 30 m site fix the scale to about 1 %),
+so that case is checked against what its GPS allows.
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from debris_twin.cameras import read_model
+from debris_twin.georef import LocalFrame
+from debris_twin.plyio import read_ply
+from debris_twin.reconstruct import ReconstructOptions, reconstruct, with_options
+
+SITE = Path(__file__).resolve().parents[1] / "scenes" / "demo"
+GSD = 0.028
+pytestmark = pytest.mark.skipif(not (SITE / "images").is_dir() or not (SITE / "truth" / "cameras").is_dir(),
+                                reason="scenes/demo is not rendered here")  # fmt: skip
+
+
+def _gcp_list(path: Path, truth_views, truth) -> int:
+    """Six ground targets spread over the site, each observed in every true view that sees it unoccluded."""
+    frame = LocalFrame.from_geo_origin(truth.geo)
+    xyz, cls = truth.xyz, np.asarray(truth.points["class"])
+    ground = np.flatnonzero(cls == 0)
+    tree = cKDTree(xyz[:, :2])
+    lines, n_points = ["EPSG:4326"], 0
+    for target in [(-9, -7), (9, -7), (-9, 7), (9, 7), (0, 0), (0, 8)]:
+        order = ground[np.argsort(np.linalg.norm(xyz[ground, :2] - target, axis=1))]
+        for i in order[:200]:
+            around = tree.query_ball_point(xyz[i, :2], 1.5)
+            if np.all(xyz[around, 2] < xyz[i, 2] + 0.2):  # open ground, nothing standing over it
+                break
+        else:
+            continue
+        p = xyz[i]
+        lat, lon, alt = frame.geodetic_from_enu(p[None])
+        seen = 0
+        for v in truth_views:
+            uv, z = v.project(np.vstack([p, xyz]))
+            u0, d0 = uv[0], z[0]
+            if not (np.isfinite(u0).all() and 20 < u0[0] < v.camera.width - 20 and 20 < u0[1] < v.camera.height - 20):
+                continue
+            near = np.linalg.norm(uv[1:] - u0, axis=1) < 3
+            if np.any(z[1:][near] < d0 - 0.2):
+                continue  # something is in front of it in this view
+            lines.append(f"{lon[0]:.10f} {lat[0]:.10f} {alt[0]:.4f} {u0[0]:.3f} {u0[1]:.3f} {v.name} t{n_points}")
+            seen += 1
+        n_points += seen >= 2
+    path.write_text("\n".join(lines) + "\n")
+    return n_points
+
+
+@pytest.fixture(scope="module")
+def site(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("site")
+    truth = read_ply(SITE / "truth" / "cloud.ply")
+    truth_views = read_model(SITE / "truth" / "cameras")
+    assert _gcp_list(tmp / "gcp_list.txt", truth_views, truth) >= 5
+    options = with_options(ReconstructOptions(), geo=str(SITE / "geo.txt"), gcp=str(tmp / "gcp_list.txt"))
+    result = reconstruct(SITE / "images", tmp / "work", options)
+    return tmp, truth, truth_views, result
+
+
+def _in_truth_frame(points, ours_geo, truth_geo):
+    return LocalFrame.from_geo_origin(truth_geo).enu_from_geodetic(
+        *LocalFrame.from_geo_origin(ours_geo).geodetic_from_enu(points)
+    )
+
+
+def _centres(work: Path, geo, truth_views, truth):
+    ours = {v.name: v.center for v in read_model(work / "sparse")}
+    names = [v.name for v in truth_views]
+    T = np.array([v.center for v in truth_views])
+    ours_c = _in_truth_frame(np.array([ours[n] for n in names]), geo, truth.geo)
+    i, j = np.triu_indices(len(names), 1)
+    dT, dO = np.linalg.norm(T[i] - T[j], axis=1), np.linalg.norm(ours_c[i] - ours_c[j], axis=1)
+    return np.linalg.norm(ours_c - T, axis=1), float(np.sum(dO * dT) / np.sum(dT * dT))
+
+
+def test_all_views_registered(site):
+    _, _, truth_views, result = site
+    assert result.registered == sorted(v.name for v in truth_views)
+    assert result.report["camera"]["focal_prior_px"] == pytest.approx(533.333, abs=1e-3)  # 24 mm equivalent
+
+
+def test_control_points_put_cameras_within_10cm(site):
+    tmp, truth, truth_views, result = site
+    g = result.report["georef"]
+    assert g["source"] == "gcp" and g["rms_m"] < 0.05
+    err, scale = _centres(tmp / "work", result.geo, truth_views, truth)
+    assert err.max() < 0.1, err
+    assert abs(scale - 1) < 0.005, scale
+
+
+def test_dense_points_on_true_surfaces(site):
+    tmp, truth, _, result = site
+    cloud = read_ply(tmp / "work" / "dense" / "fused.ply")
+    P = _in_truth_frame(cloud.xyz, cloud.geo, truth.geo)
+    Q, cls = truth.xyz, np.asarray(truth.points["class"])
+    tree = cKDTree(Q)
+    d, idx = tree.query(P, k=8)
+    # Distance to the true surface: to the plane through the nearest true points (they are 16 px apart).
+    nb = Q[idx]
+    c = nb.mean(axis=1)
+    normal = np.linalg.svd(nb - c[:, None])[2][:, 2]
+    dist = np.abs(np.sum((P - c) * normal, axis=1))
+    near = d[:, 0] < 0.5
+    on_debris = near & (cls[idx[:, 0]] > 0)
+    assert near.mean() > 0.95
+    assert np.median(dist[near]) < GSD, np.median(dist[near])
+    assert np.median(dist[on_debris]) < 2 * GSD, np.median(dist[on_debris])
+    # Coverage of the debris surfaces the views see (measured 73-77 % within 2 GSD, 88-89 % within 10 cm).
+    dq, _ = cKDTree(P).query(Q[cls > 0])
+    assert np.mean(dq < 2 * GSD) > 0.65, np.mean(dq < 2 * GSD)
+    assert np.mean(dq < 0.10) > 0.85, np.mean(dq < 0.10)
+
+
+def test_gps_alone_is_as_good_as_its_noise(site):
+    tmp, truth, truth_views, _ = site
+    copy = tmp / "gps_only"
+    shutil.copytree(tmp / "work", copy, ignore=shutil.ignore_patterns("dense"))
+    result = reconstruct(SITE / "images", copy, with_options(ReconstructOptions(), geo=str(SITE / "geo.txt"),
+                                                             dense="off"))  # fmt: skip
+    assert result.report["stages"]["mapping"]["skipped"] and result.report["georef"]["source"] == "geo.txt"
+    err, scale = _centres(copy, result.geo, truth_views, truth)
+    # 0.5 m noise per axis: the fit's residual is about the noise, the centres a fraction of it.
+    assert 0.6 < result.report["georef"]["rms_m"] < 1.2
+    assert np.median(err) < 0.5, err
+    assert abs(scale - 1) < 0.02, scale
