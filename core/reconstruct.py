@@ -20,7 +20,13 @@ SIFT without the upsampled octave (`first_octave = 0`) and at most 4,096 feature
 the same 18/18 registration as the defaults at about a fifth of the extraction and matching time
 (11 s and 8 s against 58 s and 35 s); drone images are sharp and the upsampled octave only adds
 small, unstable features. One shared RADIAL camera (k1, k2) per camera model: a drone flies one
-camera, and sharing the intrinsics over all images is what makes a small set calibrate itself.
+camera, and sharing the intrinsics over all images is what makes a small set calibrate itself; the
+focal length is held at its EXIF value when there is one (see `focal_prior` for why).
+
+Dense size: the ground sample distance (GSD) at full size is measured from the sparse points; the
+dense images are reduced only where that GSD is finer than half the target grid (2.5 cm for the
+5 cm grid), since a finer sampling than that costs time without helping a 5 cm measurement.
+Brighton Beach (4.5 cm GSD at 1600 px) therefore runs at full size; a 1 cm survey would run at 40 %.
 """
 
 from __future__ import annotations
