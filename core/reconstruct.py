@@ -243,7 +243,8 @@ def _quiet_pycolmap(verbose: bool) -> None:
     import pycolmap
 
     try:
-        pycolmap.logging.minloglevel = 0 if verbose else 2
+        # Not verbose: only FATAL, since every failure the user can act on gets a message of our own.
+        pycolmap.logging.minloglevel = 0 if verbose else 3
     except AttributeError:  # older bindings
         pass
 
