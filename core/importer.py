@@ -26,7 +26,15 @@ from .atomic import atomic_write
 from .errors import InputError
 from .georef import Similarity
 from .plyio import GeoOrigin, PointCloud, make_points, read_ply, write_ply
-from .reconstruct import ReconstructOptions, _fresh_dir, _georeference, _replace_dir, _versions, check_scale_from
+from .reconstruct import (
+    ReconstructOptions,
+    _fresh_dir,
+    _georeference,
+    _quiet_pycolmap,
+    _replace_dir,
+    _versions,
+    check_scale_from,
+)
 
 
 def find_model_dir(path: Path) -> Path:
@@ -80,6 +88,7 @@ def import_reconstruction(
     from .georef import read_geo_txt
     from .images import scan_images
 
+    _quiet_pycolmap(False)
     model_dir = find_model_dir(Path(colmap_dir))
     workdir = Path(workdir)
     if scale_from is not None:

@@ -44,10 +44,10 @@ from .errors import InputError
 class MvsOptions:
     max_sources: int = 4  # source views per reference view
     levels: int = 0  # pyramid levels (0: the coarsest, where the full sweep runs, about 200 px wide)
-    window_radius: int = 3  # NCC window (2r+1)^2 at every level
+    window_radius: int = 2  # NCC window (2r+1)^2 at every level
     refine_steps: int = 2  # per-pixel hypotheses +-k steps at each finer level
     max_planes: int = 192
-    min_ncc: float = 0.35  # photometric: mean NCC of the best sources
+    min_ncc: float = 0.25  # photometric: mean NCC of the best sources
     min_texture: float = 0.004  # grey-level std (0..1) in the window; flat patches give no depth
     min_consistent: int = 1  # geometric: sources that must agree
     max_reproj_px: float = 1.0

@@ -84,7 +84,7 @@ class ReconstructOptions:
     gps_threshold: float = 5.0  # m: RANSAC inlier distance between camera centre and GPS position
     gcp_threshold: float = 1.0  # m: same for control points
     allow_mixed_cameras: bool = False
-    fusion_min_pixels: int = 3
+    fusion_min_pixels: int = 2
     fusion_max_reproj_error: float = 2.0
     fusion_max_depth_error: float = 0.01
     fusion_max_normal_error: float = 30.0

@@ -119,10 +119,11 @@ def test_dense_points_on_true_surfaces(site):
     assert near.mean() > 0.95
     assert np.median(dist[near]) < GSD, np.median(dist[near])
     assert np.median(dist[on_debris]) < 2 * GSD, np.median(dist[on_debris])
-    # Coverage of the debris surfaces the views see (measured 73-77 % within 2 GSD, 88-89 % within 10 cm).
+    # Coverage of the debris surfaces the views see (measured 83 % within 2 GSD, 92 % within 10 cm; what
+    # is missing is mostly the walls of the portable toilets, which a fronto-parallel sweep matches badly).
     dq, _ = cKDTree(P).query(Q[cls > 0])
-    assert np.mean(dq < 2 * GSD) > 0.65, np.mean(dq < 2 * GSD)
-    assert np.mean(dq < 0.10) > 0.85, np.mean(dq < 0.10)
+    assert np.mean(dq < 2 * GSD) > 0.75, np.mean(dq < 2 * GSD)
+    assert np.mean(dq < 0.10) > 0.88, np.mean(dq < 0.10)
 
 
 def test_gps_alone_is_as_good_as_its_noise(site):
