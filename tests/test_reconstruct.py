@@ -388,3 +388,19 @@ def test_bad_sidecars(tmp_path, capsys):
     _fails(capsys, ["reconstruct", str(d), "-o", str(tmp_path / "w"), "--gcp", str(gcp)], "expected 'geo_x geo_y")
     _fails(capsys, ["reconstruct", str(d), "-o", str(tmp_path / "w"), "--scale-from", "0", "0", "0", "0", "0", "0",
                     "5"], "the two points must differ")  # fmt: skip
+
+
+@pytest.mark.parametrize("changes", [{"matcher": "spatial"}, {"matcher": "sequential"}, {"mapper": "global"}])
+def test_other_matchers_and_mappers(survey, tmp_path, changes):
+    images, work, first = survey
+    copy = tmp_path / "work"
+    shutil.copytree(work, copy, ignore=shutil.ignore_patterns("dense"))
+    result = reconstruct(images, copy, with_options(FAST, dense="off", **changes))
+    stages = result.report["stages"]
+    assert stages["features"]["skipped"] and not stages["mapping"]["skipped"]
+    if "matcher" in changes:
+        assert not stages["matches"]["skipped"]
+        assert json.loads((copy / ".stages" / "matches.json").read_text())["result"]["matcher"] == changes["matcher"]
+    assert result.registered == SUBSET
+    assert result.report["georef"]["rms_m"] < 1.5
+    assert result.report["georef"]["inliers"] == 8
