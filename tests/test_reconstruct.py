@@ -404,3 +404,19 @@ def test_other_matchers_and_mappers(survey, tmp_path, changes):
     assert result.registered == SUBSET
     assert result.report["georef"]["rms_m"] < 1.5
     assert result.report["georef"]["inliers"] == 8
+
+
+def test_interrupted_stereo_resumes_per_view(survey):
+    """A run stopped inside the stereo stage keeps the depth maps it finished and computes only the rest."""
+    images, work, _ = survey
+    maps = sorted((work / "dense" / "stereo" / "depth_maps").glob("*.photometric.bin"))
+    assert len(maps) == len(SUBSET)
+    mtimes = {p.name: p.stat().st_mtime_ns for p in maps}
+    (work / ".stages" / "stereo.json").unlink()  # as if killed before the stage finished
+    maps[0].unlink()
+    result = reconstruct(images, work, FAST)
+    assert not result.report["stages"]["stereo"]["skipped"]
+    after = {p.name: p.stat().st_mtime_ns for p in (work / "dense" / "stereo" / "depth_maps").glob("*.photometric.bin")}
+    assert set(after) == set(mtimes)
+    redone = [n for n in after if after[n] != mtimes.get(n)]
+    assert redone == [maps[0].name]
