@@ -1,12 +1,15 @@
 """Benchmark the reconstruction: per-stage time and peak memory, and accuracy against a reference cloud.
 
     python scripts/bench_reconstruct.py                      # Brighton Beach, 18 images, vs model.laz
-    python scripts/bench_reconstruct.py --images SITE/images --reference SITE/truth/cloud.ply
+    python scripts/bench_reconstruct.py --images scenes/demo/images --geo scenes/demo/geo.txt \
+        --reference scenes/demo/truth/cloud.ply
 
 Runs `reconstruct` from scratch in a temporary work folder (or --workdir, which resumes), then
 reports the dense point count, the mean offset from the reference before any alignment (which,
 for two GPS-placed reconstructions, measures the GPS and focal length handling) and the median
-cloud-to-cloud distance after a rigid ICP (target under 0.15 m on Brighton Beach).
+cloud-to-cloud distance after a rigid ICP (target under 0.15 m on Brighton Beach). The distances
+are to the nearest reference point, so they mean something only against a dense reference (a
+synthetic site's truth/cloud.ply is sampled every 16 px: use tests/test_reconstruct_site.py there).
 """
 
 from __future__ import annotations
@@ -21,7 +24,8 @@ from pathlib import Path
 import numpy as np
 
 from debris_twin.cloudcompare import compare_clouds, to_epsg
-from debris_twin.plyio import read_ply
+from debris_twin.georef import LocalFrame
+from debris_twin.plyio import PointCloud, read_ply
 from debris_twin.reconstruct import ReconstructOptions, reconstruct, with_options
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -34,17 +38,20 @@ def _default_data() -> Path:
     sys.exit("bench_reconstruct: shared/data/brighton_beach not found; give --images")
 
 
-def _reference(path: Path, ours_geo: object, epsg: int | None) -> tuple[np.ndarray, int | None]:
+def _common_frame(path: Path, cloud: PointCloud) -> tuple[np.ndarray, np.ndarray]:
+    """Reference and our points in one frame: the reference's UTM zone, or its local ENU frame."""
     if path.suffix.lower() in (".las", ".laz"):
         from debris_twin.lasio import las_to_cloud
 
         ref = las_to_cloud(path)
     else:
         ref = read_ply(path)
-    if ref.geo is None:
-        return ref.xyz, None  # same local frame as ours (a synthetic site's truth)
-    code = epsg or ref.geo.epsg
-    return to_epsg(ref.xyz, ref.geo, code), code
+    if ref.geo is None or cloud.geo is None:
+        return ref.xyz, cloud.xyz  # taken to be in the same local frame
+    if ref.geo.epsg is not None:
+        return to_epsg(ref.xyz, ref.geo, ref.geo.epsg), to_epsg(cloud.xyz, cloud.geo, ref.geo.epsg)
+    frame, ours = LocalFrame.from_geo_origin(ref.geo), LocalFrame.from_geo_origin(cloud.geo)
+    return ref.xyz, frame.enu_from_geodetic(*ours.geodetic_from_enu(cloud.xyz))
 
 
 def main() -> int:
@@ -54,12 +61,14 @@ def main() -> int:
     parser.add_argument("--workdir", type=Path, default=None, help="keep the work folder here (reruns resume)")
     parser.add_argument("--dense-size", type=int, default=None)
     parser.add_argument("--max-image-size", type=int, default=ReconstructOptions.max_image_size)
+    parser.add_argument("--geo", type=str, default=None, help="geo.txt with the image positions")
     parser.add_argument("--json", type=Path, default=None, help="also write the numbers here")
     args = parser.parse_args()
     data = None if args.images else _default_data()
     images = args.images or data / "images"
     reference = args.reference or (data / "model.laz" if data else None)
-    options = with_options(ReconstructOptions(), dense_size=args.dense_size, max_image_size=args.max_image_size)
+    options = with_options(ReconstructOptions(), dense_size=args.dense_size, max_image_size=args.max_image_size,
+                           geo=args.geo)  # fmt: skip
     with tempfile.TemporaryDirectory(prefix="bench_reconstruct_") as tmp:
         work = args.workdir or Path(tmp) / "work"
         start = time.perf_counter()
@@ -79,9 +88,7 @@ def main() -> int:
             print(f"{name:<10} {st['seconds']:>8.1f} {st['peak_rss_mb']:>8.0f}{skipped}")
         if reference is not None and result.fused is not None:
             t0 = time.perf_counter()
-            cloud = read_ply(result.fused)
-            ref_xyz, code = _reference(reference, cloud.geo, None)
-            ours = to_epsg(cloud.xyz, cloud.geo, code) if code else cloud.xyz
+            ref_xyz, ours = _common_frame(reference, read_ply(result.fused))
             cmp = compare_clouds(ours, ref_xyz)
             centroid = ours.mean(axis=0)
             out["comparison"] = {
