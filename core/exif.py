@@ -12,7 +12,6 @@ sensor), from which readers get the exact focal length in pixels.
 
 from __future__ import annotations
 
-import math
 import os
 import struct
 from collections.abc import Sequence
@@ -24,12 +23,7 @@ import numpy as np
 
 from .atomic import atomic_write
 from .errors import InputError
-
-_A = 6378137.0  # WGS84 semi-major axis (m)
-_F = 1.0 / 298.257223563
-_E2 = _F * (2.0 - _F)
-_B = _A * (1.0 - _F)
-_EP2 = (_A * _A - _B * _B) / (_B * _B)
+from .georef import LocalFrame
 
 GPS_IFD = 0x8825
 EXIF_IFD = 0x8769
@@ -40,46 +34,16 @@ _TAG_PIXX, _TAG_PIXY, _TAG_DATETIME_ORIGINAL = 0xA002, 0xA003, 0x9003
 _FPUNIT_MM = 4
 
 
-def _ecef(lat: np.ndarray, lon: np.ndarray, h: np.ndarray) -> np.ndarray:
-    phi, lam = np.radians(lat), np.radians(lon)
-    n = _A / np.sqrt(1.0 - _E2 * np.sin(phi) ** 2)
-    return np.stack(
-        [(n + h) * np.cos(phi) * np.cos(lam), (n + h) * np.cos(phi) * np.sin(lam), (n * (1 - _E2) + h) * np.sin(phi)],
-        axis=-1,
-    )
-
-
-def _enu_basis(lat0: float, lon0: float) -> np.ndarray:
-    """Rows: east, north, up unit vectors in ECEF at the origin."""
-    phi, lam = math.radians(lat0), math.radians(lon0)
-    sp, cp, sl, cl = math.sin(phi), math.cos(phi), math.sin(lam), math.cos(lam)
-    return np.array([[-sl, cl, 0.0], [-sp * cl, -sp * sl, cp], [cp * cl, cp * sl, sp]])
-
-
 def enu_to_wgs84(enu: np.ndarray, lat0: float, lon0: float, alt0: float) -> np.ndarray:
     """(N, 3) local east, north, up metres to (N, 3) latitude, longitude (degrees), height (m)."""
-    enu = np.atleast_2d(np.asarray(enu, dtype=np.float64))
-    xyz = _ecef(np.array(lat0), np.array(lon0), np.array(alt0)) + enu @ _enu_basis(lat0, lon0)
-    x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
-    p = np.hypot(x, y)
-    lon = np.arctan2(y, x)
-    # Bowring's start, then Newton-like refinement: sub-millimetre everywhere near the surface.
-    theta = np.arctan2(z * _A, p * _B)
-    lat = np.arctan2(z + _EP2 * _B * np.sin(theta) ** 3, p - _E2 * _A * np.cos(theta) ** 3)
-    for _ in range(3):
-        n = _A / np.sqrt(1.0 - _E2 * np.sin(lat) ** 2)
-        h = p / np.cos(lat) - n
-        lat = np.arctan2(z, p * (1.0 - _E2 * n / (n + h)))
-    n = _A / np.sqrt(1.0 - _E2 * np.sin(lat) ** 2)
-    h = p / np.cos(lat) - n
-    return np.column_stack([np.degrees(lat), np.degrees(lon), h])
+    lat, lon, h = LocalFrame(lat0, lon0, alt0).geodetic_from_enu(np.atleast_2d(np.asarray(enu, np.float64)))
+    return np.column_stack([lat, lon, h])
 
 
 def wgs84_to_enu(lla: np.ndarray, lat0: float, lon0: float, alt0: float) -> np.ndarray:
     """(N, 3) latitude, longitude (degrees), height (m) to local east, north, up metres."""
     lla = np.atleast_2d(np.asarray(lla, dtype=np.float64))
-    d = _ecef(lla[:, 0], lla[:, 1], lla[:, 2]) - _ecef(np.array(lat0), np.array(lon0), np.array(alt0))
-    return d @ _enu_basis(lat0, lon0).T
+    return LocalFrame(lat0, lon0, alt0).enu_from_geodetic(lla[:, 0], lla[:, 1], lla[:, 2])
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,6 @@ import base64
 import html
 import io
 import json
-import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +21,7 @@ import numpy as np
 from .atomic import atomic_write
 from .debris_table import read_table
 from .errors import InputError
+from .georef import LocalFrame
 from .plyio import GeoOrigin, read_ply
 from .tables import ClassTable, load_categories, load_classes
 
@@ -73,15 +73,8 @@ def _energy_text(joules: float) -> str:
 def _lat_lon(geo: GeoOrigin | None, x: float, y: float, z: float) -> str:
     if geo is None or geo.lat is None or geo.lon is None:
         return ""
-    # Small-offset ENU to geodetic (metres to degrees on the WGS84 ellipsoid at the origin).
-    a, f = 6378137.0, 1 / 298.257223563
-    e2 = f * (2 - f)
-    lat = math.radians(geo.lat)
-    n = a / math.sqrt(1 - e2 * math.sin(lat) ** 2)
-    m = a * (1 - e2) / (1 - e2 * math.sin(lat) ** 2) ** 1.5
-    d_lat = math.degrees(y / m)
-    d_lon = math.degrees(x / (n * math.cos(lat)))
-    return f"{geo.lat + d_lat:.6f}, {geo.lon + d_lon:.6f}"
+    lat, lon, _ = LocalFrame.from_geo_origin(geo).geodetic_from_enu(np.array([[x, y, z]]))
+    return f"{lat[0]:.6f}, {lon[0]:.6f}"
 
 
 def _category_plot(rows: list[dict], classes: ClassTable, keys: list[str]) -> str:
