@@ -1,0 +1,59 @@
+"""The shipped segmentation model: its contract, its accuracy on the held-out demo site, its false alarms."""
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from debris_twin.segment import DEFAULT_MODEL, iou_per_class, list_images, load_segmenter, read_rgb, segment_image
+from debris_twin.tables import load_classes
+
+ROOT = Path(__file__).resolve().parents[1]
+DEMO = ROOT / "scenes" / "demo"
+BRIGHTON = ROOT.parent / "shared" / "data" / "brighton_beach" / "images"
+CLASSES = load_classes()
+# The acceptance bar of the shipped model (issue: mean IoU over the five debris classes on held-out sites).
+MIN_DEMO_MIOU = 0.80
+
+pytestmark = pytest.mark.skipif(
+    not DEFAULT_MODEL.is_file(), reason="no shipped model yet: train one with scripts/train_segmenter.py"
+)
+
+
+@pytest.fixture(scope="module")
+def model():
+    return load_segmenter(DEFAULT_MODEL, CLASSES)
+
+
+def test_shipped_model_meets_the_contract_and_describes_itself(model):
+    assert DEFAULT_MODEL.stat().st_size <= 50e6
+    assert model.class_ids.tolist() == [0, 1, 2, 3, 4, 5]
+    meta = model.metadata
+    assert meta["class_names"] == [c.name for c in CLASSES.classes]
+    assert meta["input_size"] >= 512 and meta["stride"] == 32
+    assert meta["held_out"]["miou_debris"] > 0
+    assert "synthetic" in meta["training_data"]
+
+
+def test_shipped_model_on_the_held_out_demo_site(model):
+    # The demo site (seed 11) was never trained on; its renders and true labels ship in scenes/demo.
+    predicted, truth = [], []
+    for path in list_images(DEMO / "images"):
+        labels, _ = segment_image(model, read_rgb(path))
+        predicted.append(labels.ravel())
+        truth.append(cv2.imread(str(DEMO / "truth" / "labels" / f"{path.stem}.png"), cv2.IMREAD_UNCHANGED).ravel())
+    ious = iou_per_class(np.concatenate(predicted), np.concatenate(truth), [c.id for c in CLASSES.classes])
+    debris = [ious[c.id] for c in CLASSES.debris]
+    assert ious[0] > 0.98
+    assert np.mean(debris) >= MIN_DEMO_MIOU, {CLASSES[c].name: round(v, 3) for c, v in ious.items()}
+
+
+@pytest.mark.skipif(not BRIGHTON.is_dir(), reason="the shared Brighton Beach survey is not beside the repo")
+def test_few_false_alarms_on_a_real_park_without_debris(model):
+    debris = total = 0
+    for path in list_images(BRIGHTON):
+        labels, _ = segment_image(model, read_rgb(path))
+        debris += int(np.count_nonzero(labels))
+        total += labels.size
+    assert debris / total < 0.01
