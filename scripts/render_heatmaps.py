@@ -76,36 +76,18 @@ def script_args(argv: Sequence[str]) -> list[str]:
     return argv[argv.index("--") + 1 :] if "--" in argv else argv[1:]
 
 
-def _use_gpu(errors: object) -> None:
-    import bpy
-
-    prefs = bpy.context.preferences.addons["cycles"].preferences
-    for kind in ("OPTIX", "CUDA", "HIP", "ONEAPI", "METAL"):
-        try:
-            prefs.compute_device_type = kind
-        except TypeError:
-            continue
-        prefs.get_devices()
-        devices = [d for d in prefs.devices if d.type == kind]
-        if devices:
-            for d in devices:
-                d.use = True
-            return
-    raise errors.DebrisTwinError("--device gpu: Cycles finds no GPU here")
-
-
 def run(args: argparse.Namespace) -> int:
     import bpy
 
     load_extension()
-    errors = importlib.import_module(f"{PACKAGE}.core.errors")
+    gpu = importlib.import_module(f"{PACKAGE}.addon.gpu")
     cloudmod = importlib.import_module(f"{PACKAGE}.addon.cloud")
     pipeline = importlib.import_module(f"{PACKAGE}.addon.pipeline")
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
     sc = bpy.context.scene
     if args.device == "gpu":
-        _use_gpu(errors)
+        gpu.use_gpu("--device gpu")
     obj, warnings = cloudmod.import_cloud(
         args.ply, shape=args.shape.upper(), radius=args.radius,
         classes_path=args.classes_path, categories_path=args.categories_path,

@@ -19,34 +19,18 @@ from pathlib import Path
 import bpy
 import numpy as np
 
-from ...core.errors import DebrisTwinError
 from ...core.site_spec import RenderSpec
+from ..gpu import use_gpu
 from . import exr
 
 NO_HIT_DEPTH = 1e9  # Cycles writes 1e10 where a ray leaves the scene
-
-
-def _use_gpu() -> None:
-    prefs = bpy.context.preferences.addons["cycles"].preferences
-    for kind in ("OPTIX", "CUDA", "HIP", "ONEAPI", "METAL"):
-        try:
-            prefs.compute_device_type = kind
-        except TypeError:
-            continue
-        prefs.get_devices()
-        devices = [d for d in prefs.devices if d.type == kind]
-        if devices:
-            for d in devices:
-                d.use = True
-            return
-    raise DebrisTwinError("render.device = 'GPU': Cycles finds no GPU here")
 
 
 def configure(scene: bpy.types.Scene, settings: RenderSpec, seed: int) -> None:
     scene.render.engine = "CYCLES"
     cycles = scene.cycles
     if settings.device == "GPU":
-        _use_gpu()
+        use_gpu("render.device = 'GPU'")
         cycles.device = "GPU"
     else:
         cycles.device = "CPU"
