@@ -15,7 +15,15 @@ from . import __version__
 from .errors import DebrisTwinError
 
 # Each module defines register(subparsers) adding one subcommand whose `func(args) -> int` runs it.
-COMMAND_MODULES = ("cli_reconstruct", "cli_segment", "cli_project", "cli_measure", "cli_risk", "cli_export")
+COMMAND_MODULES = (
+    "cli_run",
+    "cli_reconstruct",
+    "cli_segment",
+    "cli_project",
+    "cli_measure",
+    "cli_risk",
+    "cli_export",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

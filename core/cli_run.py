@@ -1,0 +1,178 @@
+"""`debris-twin run`: drone images to the ranked debris list, heatmaps, exports and report, in one command.
+
+The stages are the stage commands themselves, in order, each reading the files the previous one
+wrote (../shared/docs/contracts.md), so a run can be inspected or continued stage by stage. A stage
+is skipped when run.json says it finished with the same inputs and options; reconstruct and segment
+also resume inside themselves. run.json records options, versions, per-stage times and peak memory
+and the checksums of the input images.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import importlib.metadata
+import json
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from . import __version__
+from .atomic import atomic_write
+from .errors import DebrisTwinError, InputError
+from .segment import DEFAULT_MODEL, list_images
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "run",
+        help="the whole chain: images to debris list, heatmaps, exports and report",
+        description="Reconstruct, segment, project, measure, risk, render, export and report, in WORKDIR, "
+        "resumably. See the stage commands for each stage's files.",
+    )
+    p.add_argument("images", type=Path, help="folder of drone images with GPS EXIF")
+    p.add_argument("-o", "--workdir", type=Path, required=True)
+    p.add_argument("--model", type=Path, default=None, help="segmentation model (default: the shipped one)")
+    p.add_argument("--truth-labels", type=Path, default=None, metavar="DIR",
+                   help="use these label images (a synthetic site's truth/labels) instead of the network")  # fmt: skip
+    p.add_argument("--wind", default=None, help="one category or speed (default: every category)")
+    p.add_argument("--risk-model", choices=("paper", "flight"), default="paper")
+    p.add_argument("--render", action=argparse.BooleanOptionalAction, default=True,
+                   help="render class and energy views with Blender (default on)")  # fmt: skip
+    p.add_argument("--geo", type=Path, default=None, help="OpenDroneMap geo.txt, passed to reconstruct")
+    p.add_argument("--gcp", type=Path, default=None, help="ground control points, passed to reconstruct")
+    p.add_argument("--max-image-size", type=int, default=None, help="passed to reconstruct")
+    p.set_defaults(func=run)
+    e = subparsers.add_parser(
+        "evaluate",
+        help="compare a run with a synthetic site's truth",
+        description="Per-object volume error (objects matched by class and position), missed and false objects, "
+        "3D label confusion and scale error of a run against SITEDIR's truth; writes WORKDIR/evaluation.json.",
+    )
+    e.add_argument("workdir", type=Path)
+    e.add_argument("sitedir", type=Path)
+    e.add_argument("--match", type=float, default=1.5, metavar="M", help="largest plan distance of a match")
+    e.set_defaults(func=run_evaluate)
+
+
+def run_evaluate(args: argparse.Namespace) -> int:
+    from .evaluate import evaluate
+
+    result = evaluate(args.workdir, args.sitedir, match_m=args.match)
+    print(f"{'truth':<20} {'class':<16} {'true m3':>8} {'run m3':>8} {'error':>7}")
+    for o in result["objects"]:
+        print(f"{o['truth']:<20} {o['class']:<16} {o['true_volume_m3']:>8.3f} {o['volume_m3']:>8.3f} "
+              f"{100 * o['volume_error']:>+6.1f}%")  # fmt: skip
+    s = result["summary"]
+    print(f"matched {s['matched']}, missed {s['missed']}, false {s['false']}; scale error "
+          f"{100 * result.get('scale_error', float('nan')):+.2f} %; 3D label accuracy "
+          f"{100 * result.get('label_accuracy', float('nan')):.1f} %")  # fmt: skip
+    print(f"wrote {args.workdir / 'evaluation.json'}")
+    return 0
+
+
+def _checksums(images: list[Path]) -> dict[str, str]:
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in images}
+
+
+def _signature(*parts: object) -> str:
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _stamp(paths: list[Path]) -> list:
+    """Size and modification time of input files: a stage reruns when one of them changes."""
+    out = []
+    for path in paths:
+        files = sorted(path.rglob("*")) if path.is_dir() else [path]
+        out.append([(str(f), f.stat().st_size, f.stat().st_mtime_ns) for f in files if f.is_file()])
+    return out
+
+
+def _peak_mib() -> float:
+    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    return max(own, children) / 1024
+
+
+def run(args: argparse.Namespace) -> int:
+    from .cli import main as stage_main
+
+    images = list_images(args.images)
+    work: Path = args.workdir
+    work.mkdir(parents=True, exist_ok=True)
+    state_path = work / "run.json"
+    state = json.loads(state_path.read_text()) if state_path.is_file() else {}
+    done: dict = state.get("stages", {})
+    model = args.model or DEFAULT_MODEL
+    if args.truth_labels is None and not model.is_file():
+        raise InputError(f"{model}: no segmentation model (train one with scripts/train_segmenter.py, or pass "
+                         "--truth-labels for a synthetic site)")  # fmt: skip
+    if args.truth_labels is not None and not args.truth_labels.is_dir():
+        raise InputError(f"{args.truth_labels}: no such folder of label images")
+    masks = args.truth_labels or work / "masks"
+
+    reconstruct = ["reconstruct", str(args.images), "-o", str(work)]
+    for flag, value in (("--geo", args.geo), ("--gcp", args.gcp), ("--max-image-size", args.max_image_size)):
+        if value is not None:
+            reconstruct += [flag, str(value)]
+    stages: list[tuple[str, list[str] | None, list[Path]]] = [
+        ("reconstruct", reconstruct, [args.images]),
+        ("segment", None if args.truth_labels else ["segment", str(args.images), "-o", str(masks), "--model",
+                                                     str(model)], [args.images, model]),  # fmt: skip
+        ("project", ["project", str(work / "dense" / "fused.ply"), "--model", str(work / "sparse"), "--labels",
+                     str(masks), "-o", str(work / "labelled.ply")], [work / "dense" / "fused.ply", masks]),  # fmt: skip
+        ("measure", ["measure", str(work / "labelled.ply"), "-o", str(work)], [work / "labelled.ply"]),
+        ("risk", ["risk", str(work), "--model", args.risk_model] + (["--wind", args.wind] if args.wind else []),
+         [work / "measured.ply"]),  # fmt: skip
+        ("render", [sys.executable, str(REPO / "scripts" / "render_heatmaps.py"), str(work / "risk.ply"), "-o",
+                    str(work / "renders"), "--resolution", "960x600", "--samples", "4"] if args.render else None,
+         [work / "risk.ply"]),  # fmt: skip
+        ("export", ["export", str(work)], [work / "risk.ply"]),
+        ("report", ["report", str(work)], [work / "debris.csv", work / "renders"]),
+    ]
+    timings = state.get("timings", {})
+    for number, (name, command, inputs) in enumerate(stages, start=1):
+        if command is None:
+            continue
+        existing = [p for p in inputs if p.exists()]
+        signature = _signature(command, _stamp(existing))
+        if done.get(name) == signature:
+            print(f"[{number}/{len(stages)}] {name}: up to date", flush=True)
+            continue
+        print(f"[{number}/{len(stages)}] {name}", flush=True)
+        began = time.perf_counter()
+        if command[0] == sys.executable:
+            code = subprocess.run(command, check=False).returncode
+        else:
+            code = stage_main(command)
+        if code != 0:
+            raise DebrisTwinError(f"stage {name} failed (exit {code}); fix it and rerun: finished stages are kept")
+        timings[name] = round(time.perf_counter() - began, 2)
+        done[name] = _signature(command, _stamp([p for p in inputs if p.exists()]))
+        state.update(stages=done, timings=timings)
+        with atomic_write(state_path, "w") as handle:
+            json.dump(state, handle, indent=2)
+
+    versions = {"debris-twin": __version__}
+    for package in ("numpy", "pycolmap", "onnxruntime", "scipy", "plyfile", "laspy", "bpy"):
+        try:
+            versions[package] = importlib.metadata.version(package)
+        except importlib.metadata.PackageNotFoundError:
+            pass
+    state.update(
+        options={k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items() if k != "func"},
+        versions=versions,
+        peak_memory_mib=round(_peak_mib(), 1),
+        total_s=round(sum(timings.values()), 1),
+        input_checksums=_checksums(images),
+        labels="truth" if args.truth_labels else f"network {model.name}",
+    )
+    with atomic_write(state_path, "w") as handle:
+        json.dump(state, handle, indent=2)
+    print(f"done in {state['total_s']} s: {work / 'report.html'}, {work / 'debris.csv'}, {work / 'site.laz'}, "
+          f"{work / 'objects.geojson'}")  # fmt: skip
+    return 0

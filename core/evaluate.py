@@ -1,0 +1,121 @@
+"""Compare a run with a synthetic site's truth: volumes per object, 3D label confusion, misses, scale.
+
+Both sides are brought into the site's local frame through their geographic origins (the run's is
+fitted to noisy GPS, so a few decimetres of offset are expected). Objects match by class and plan
+distance (nearest first, within `match_m`). The scale error is that of the similarity from the
+run's camera centres to the true ones.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from .atomic import atomic_write
+from .debris_table import read_table
+from .errors import InputError
+from .georef import LocalFrame, umeyama
+from .plyio import GeoOrigin, read_ply
+from .tables import ClassTable, load_classes
+
+
+def _to_site(points: np.ndarray, run_geo: GeoOrigin | None, site_geo: GeoOrigin, where: str) -> np.ndarray:
+    if run_geo is None:
+        raise InputError(f"{where}: no geographic origin; cannot compare with the site's truth")
+    lat, lon, h = LocalFrame.from_geo_origin(run_geo).geodetic_from_enu(points)
+    return LocalFrame.from_geo_origin(site_geo).enu_from_geodetic(lat, lon, h)
+
+
+def _camera_centres(model_dir: Path) -> dict[str, np.ndarray]:
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(model_dir))
+    out = {}
+    for image in rec.images.values():
+        pose = image.cam_from_world() if callable(image.cam_from_world) else image.cam_from_world
+        out[Path(image.name).name] = np.asarray(pose.inverse().translation)
+    return out
+
+
+def evaluate(workdir: str | os.PathLike[str], sitedir: str | os.PathLike[str], classes: ClassTable | None = None,
+             match_m: float = 1.5) -> dict:  # fmt: skip
+    workdir, sitedir = Path(workdir), Path(sitedir)
+    classes = classes or load_classes()
+    truth_path = sitedir / "truth" / "objects.json"
+    if not truth_path.is_file():
+        raise InputError(f"{truth_path}: no such file (not a synthetic site)")
+    truth = json.loads(truth_path.read_text())
+    site_geo = GeoOrigin(**truth["geo_origin"])
+    rows = read_table(workdir / "debris.csv")
+    measured = read_ply(workdir / "measured.ply")
+    run_xyz = np.array([[r["x"], r["y"], r["z"]] for r in rows]).reshape(-1, 3)
+    run_site = _to_site(run_xyz, measured.geo, site_geo, str(workdir / "measured.ply")) if len(rows) else run_xyz
+    true_objects = [o for o in truth["objects"] if o["is_debris"]]
+
+    pairs = []
+    for ti, obj in enumerate(true_objects):
+        for ri, row in enumerate(rows):
+            if row["class"] == obj["class"]:
+                d = float(np.hypot(*(run_site[ri, :2] - np.asarray(obj["pose"]["position_m"][:2]))))
+                if d <= match_m:
+                    pairs.append((d, ti, ri))
+    matched_t, matched_r, objects, offsets = set(), set(), [], []
+    for d, ti, ri in sorted(pairs):
+        if ti in matched_t or ri in matched_r:
+            continue
+        matched_t.add(ti)
+        matched_r.add(ri)
+        offsets.append(np.asarray(true_objects[ti]["pose"]["position_m"][:2]) - run_site[ri, :2])
+        obj, row = true_objects[ti], rows[ri]
+        true_v = float(obj["envelope_volume_m3"])
+        objects.append({
+            "truth": obj["name"], "id": row["id"], "class": obj["class"], "distance_m": round(d, 3),
+            "true_volume_m3": true_v, "volume_m3": row["volume_m3"], "volume_error": row["volume_m3"] / true_v - 1,
+            "volume_err_m3": row["volume_err_m3"],
+        })  # fmt: skip
+    missed = [true_objects[i]["name"] for i in range(len(true_objects)) if i not in matched_t]
+    false = [rows[i]["id"] for i in range(len(rows)) if i not in matched_r]
+
+    result: dict = {"objects": sorted(objects, key=lambda o: o["truth"]), "missed": missed, "false_objects": false}
+    true_cams = sitedir / "truth" / "cameras"
+    if (workdir / "sparse").is_dir() and true_cams.is_dir():
+        run_c, true_c = _camera_centres(workdir / "sparse"), _camera_centres(true_cams)
+        names = sorted(set(run_c) & set(true_c))
+        if len(names) >= 3:
+            src = _to_site(np.array([run_c[n] for n in names]), measured.geo, site_geo, "sparse")
+            dst = np.array([true_c[n] for n in names])
+            sim = umeyama(src, dst, with_scale=True)
+            result["scale_error"] = float(sim.scale - 1)
+            result["camera_offset_m"] = float(np.median(np.linalg.norm(src - dst, axis=1)))
+    cloud_path = sitedir / "truth" / "cloud.ply"
+    labelled = workdir / "labelled.ply"
+    if cloud_path.is_file() and labelled.is_file():
+        from scipy.spatial import cKDTree
+
+        true_cloud, run_cloud = read_ply(cloud_path), read_ply(labelled)
+        pts = _to_site(run_cloud.xyz, run_cloud.geo, site_geo, str(labelled))
+        # The run sits a GPS error away from the truth: take that offset out before pairing points.
+        shift = np.zeros(3)
+        if offsets:
+            shift[:2] = np.median(np.array(offsets), axis=0)
+        dist, index = cKDTree(true_cloud.xyz).query(pts + shift, k=1, workers=-1)
+        near = dist < 0.1
+        ids = [c.id for c in classes.classes]
+        confusion = np.zeros((len(ids), len(ids)), dtype=np.int64)
+        t_cls = np.asarray(true_cloud.points["class"])[index[near]]
+        r_cls = np.asarray(run_cloud.points["class"])[near]
+        np.add.at(confusion, (np.searchsorted(ids, t_cls), np.searchsorted(ids, r_cls)), 1)
+        names = [classes[i].name for i in ids]
+        result["label_confusion"] = {"classes": names, "rows_truth_cols_run": confusion.tolist()}
+        result["label_accuracy"] = float(np.trace(confusion) / max(confusion.sum(), 1))
+        result["points_compared"] = int(near.sum())
+        result["plan_offset_m"] = float(np.hypot(*shift[:2]))
+    errors = [abs(o["volume_error"]) for o in objects]
+    result["summary"] = {"matched": len(objects), "missed": len(missed), "false": len(false),
+                         "median_abs_volume_error": float(np.median(errors)) if errors else None}  # fmt: skip
+    with atomic_write(workdir / "evaluation.json", "w") as handle:
+        json.dump(result, handle, indent=2)
+    return result

@@ -1,0 +1,56 @@
+"""The whole chain on the shipped demo site with its true labels, checked against the site's truth."""
+
+import json
+from pathlib import Path
+
+import laspy
+import pytest
+
+from debris_twin.cli import main
+from debris_twin.plyio import read_ply
+
+ROOT = Path(__file__).resolve().parents[1]
+DEMO = ROOT / "scenes" / "demo"
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    work = tmp_path_factory.mktemp("run") / "work"
+    args = ["run", str(DEMO / "images"), "-o", str(work), "--truth-labels", str(DEMO / "truth" / "labels"),
+            "--no-render"]  # fmt: skip
+    assert main(args) == 0
+    return work, args
+
+
+def test_run_finds_every_object_and_measures_the_stacks(run_dir, capsys):
+    work, _ = run_dir
+    assert main(["evaluate", str(work), str(DEMO)]) == 0
+    result = json.loads((work / "evaluation.json").read_text())
+    assert result["summary"] == {**result["summary"], "matched": 12, "missed": 0, "false": 0}
+    # GPS alone (0.5 m noise per photo) fixes the scale to about 1 %; control points do better.
+    assert abs(result["scale_error"]) < 0.02
+    assert result["label_accuracy"] > 0.95
+    for obj in result["objects"]:
+        if obj["class"] == "plywood":  # every stack here is 0.5 m3 or more
+            assert abs(obj["volume_error"]) < 0.05, obj
+
+
+def test_run_records_itself_and_resumes(run_dir, capsys):
+    work, args = run_dir
+    state = json.loads((work / "run.json").read_text())
+    assert set(state["timings"]) == {"reconstruct", "project", "measure", "risk", "export", "report"}
+    assert len(state["input_checksums"]) == 30 and state["labels"] == "truth"
+    assert state["versions"]["debris-twin"] and state["peak_memory_mib"] > 0
+    capsys.readouterr()
+    assert main(args) == 0
+    assert capsys.readouterr().out.count("up to date") == 6
+
+
+def test_run_exports_read_back(run_dir):
+    work, _ = run_dir
+    risk = read_ply(work / "risk.ply")
+    las = laspy.read(work / "site.laz")
+    assert las.header.point_count == len(risk)
+    geojson = json.loads((work / "objects.geojson").read_text())
+    assert len(geojson["features"]) == 12
+    assert (work / "report.html").stat().st_size > 10_000
