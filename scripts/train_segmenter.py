@@ -108,7 +108,9 @@ def to_tensor(images: list[np.ndarray]) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(batch.transpose(0, 3, 1, 2), dtype=np.float32))
 
 
-def evaluate(model: SegNet, pairs: list[tuple[Path, Path]], long_side: int, class_ids: list[int]) -> dict[int, float]:
+def evaluate(
+    model: SegNet, pairs: list[tuple[Path, Path]], long_side: int, class_ids: list[int], device: str = "cpu"
+) -> dict[int, float]:
     """IoU per class over all validation pixels, at the size the model will run at."""
     model.eval()
     predicted, truth = [], []
@@ -118,8 +120,8 @@ def evaluate(model: SegNet, pairs: list[tuple[Path, Path]], long_side: int, clas
             h, w = image.shape[:2]
             ph, pw = (-h) % STRIDE, (-w) % STRIDE
             padded = np.pad(image, ((0, ph), (0, pw), (0, 0)), mode="reflect").astype(np.float32) / 255
-            logits = model(to_tensor([padded]))[0, :, :h, :w]
-            predicted.append(np.asarray(class_ids, np.uint8)[logits.argmax(0).numpy()])
+            logits = model(to_tensor([padded]).to(device))[0, :, :h, :w]
+            predicted.append(np.asarray(class_ids, np.uint8)[logits.argmax(0).cpu().numpy()])
             truth.append(label)
     model.train()
     return iou_per_class(np.concatenate([p.ravel() for p in predicted]), np.concatenate([t.ravel() for t in truth]),
@@ -148,15 +150,15 @@ def train(args: argparse.Namespace) -> None:
     pixel_counts = np.bincount(np.concatenate([lab.ravel() for _, lab in cache]), minlength=len(class_ids))
     # Inverse square-root frequency: rare debris classes count without swamping the background.
     weights = 1.0 / np.sqrt(np.maximum(pixel_counts / pixel_counts.sum(), 1e-4))
-    weights = torch.tensor(weights / weights.mean(), dtype=torch.float32)
+    weights = torch.tensor(weights / weights.mean(), dtype=torch.float32).to(args.device)
 
-    model = SegNet(len(class_ids))
+    model = SegNet(len(class_ids)).to(args.device)
     optimiser = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=1e-4)
     args.out.mkdir(parents=True, exist_ok=True)
     last, best_path, log_path = args.out / "last.pt", args.out / "best.pt", args.out / "log.csv"
     start_epoch, best, spent = 0, -1.0, 0.0
     if args.resume and last.is_file():
-        state = torch.load(last, weights_only=False)
+        state = torch.load(last, weights_only=False, map_location=args.device)
         model.load_state_dict(state["model"])
         optimiser.load_state_dict(state["optimiser"])
         start_epoch, best, spent = state["epoch"] + 1, state["best"], state["seconds"]
@@ -176,14 +178,14 @@ def train(args: argparse.Namespace) -> None:
                 group["lr"] = lr
             picks = rng.integers(0, len(cache), size=args.batch)
             views = [augment(*cache[i], args.crop, rng) for i in picks]
-            x = to_tensor([v[0] for v in views])
-            y = torch.from_numpy(np.stack([v[1] for v in views]).astype(np.int64))
+            x = to_tensor([v[0] for v in views]).to(args.device)
+            y = torch.from_numpy(np.stack([v[1] for v in views]).astype(np.int64)).to(args.device)
             loss = F.cross_entropy(model(x), y, weight=weights)
             optimiser.zero_grad()
             loss.backward()
             optimiser.step()
             losses.append(loss.item())
-        ious = evaluate(model, val_pairs, args.long_side, class_ids)
+        ious = evaluate(model, val_pairs, args.long_side, class_ids, args.device)
         debris = [ious[i] for i in class_ids if i != 0 and not math.isnan(ious[i])]
         miou = float(np.mean(debris)) if debris else 0.0
         spent += time.perf_counter() - began
@@ -212,7 +214,7 @@ def export(checkpoint: Path, out: Path) -> None:
 
     classes = load_classes()
     class_ids = [c.id for c in classes.classes]
-    state = torch.load(checkpoint, weights_only=False)
+    state = torch.load(checkpoint, weights_only=False, map_location="cpu")
     model = SegNet(len(class_ids))
     model.load_state_dict(state["model"])
     model.eval()
@@ -261,6 +263,8 @@ def main() -> None:
     parser.add_argument("--minutes", type=float, default=45.0, help="stop after this much training time")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--resume", action="store_true")
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu",
+                        help="torch device (default: cuda when there is one)")  # fmt: skip
     args = parser.parse_args()
     if args.export:
         export(args.export, args.out)
