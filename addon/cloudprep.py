@@ -182,13 +182,22 @@ def prepare(cloud: PointCloud, where: str, classes: ClassTable) -> Prepared:
     attributes.append(Attribute(SPACING_ATTRIBUTE, "(derived)", "FLOAT", local_spacing(xyz, spacing)))
 
     ke_min, ke_max = scales.ke_range(points)
+    # Frame the site, not the stray points a stereo reconstruction scatters around it: the box holds
+    # 99 % of the points on each axis plus a small margin, and every debris point.
+    low, high = np.percentile(xyz, [0.5, 99.5], axis=0)
+    pad = 0.01 * (high - low)
+    low, high = low - pad, high + pad
+    if "class" in names:
+        debris = xyz[np.asarray(points["class"]) > 0]
+        if len(debris):
+            low, high = np.minimum(low, debris.min(axis=0)), np.maximum(high, debris.max(axis=0))
     volume_max = scales.nice_max(float(points["volume"].max())) if "volume" in names else 1.0
     return Prepared(
         xyz=xyz,
         shift=(float(shift[0]), float(shift[1]), float(shift[2])),
         attributes=attributes,
-        bbox_min=tuple(float(v) for v in xyz.min(axis=0)),  # type: ignore[arg-type]
-        bbox_max=tuple(float(v) for v in xyz.max(axis=0)),  # type: ignore[arg-type]
+        bbox_min=tuple(float(v) for v in low),  # type: ignore[arg-type]
+        bbox_max=tuple(float(v) for v in high),  # type: ignore[arg-type]
         spacing=spacing,
         ke_min=ke_min,
         ke_max=ke_max,
