@@ -224,17 +224,23 @@ def _find_model_files(path: Path) -> None:
             raise InputError(f"{path}: not a COLMAP model ({part}.bin or {part}.txt is missing)")
 
 
-def read_model(path: str | os.PathLike[str]) -> list[View]:
-    """The registered images of a COLMAP model (binary or text), sorted by name."""
+def open_reconstruction(path: str | os.PathLike[str]):  # noqa: ANN201 (pycolmap is imported lazily)
+    """pycolmap's Reconstruction of a model folder, or a one-line InputError that names the folder."""
     import pycolmap
 
-    path = Path(path)
-    _find_model_files(path)
     try:
-        rec = pycolmap.Reconstruction(str(path))
+        return pycolmap.Reconstruction(str(path))
     except Exception as exc:  # pycolmap raises plain RuntimeError/ValueError for any unreadable model
         message = str(exc).strip().splitlines()[-1] if str(exc).strip() else type(exc).__name__
         raise InputError(f"{path}: unreadable COLMAP model ({message})") from None
+
+
+def read_model(path: str | os.PathLike[str]) -> list[View]:
+    """The registered images of a COLMAP model (binary or text), sorted by name."""
+
+    path = Path(path)
+    _find_model_files(path)
+    rec = open_reconstruction(path)
     cameras: dict[int, Camera] = {}
     for camera_id, cam in rec.cameras.items():
         model = cam.model.name

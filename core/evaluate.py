@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import atomic_write
+from .cameras import read_model
 from .debris_table import read_table
 from .errors import InputError
 from .georef import LocalFrame, umeyama
@@ -30,14 +31,7 @@ def _to_site(points: np.ndarray, run_geo: GeoOrigin | None, site_geo: GeoOrigin,
 
 
 def _camera_centres(model_dir: Path) -> dict[str, np.ndarray]:
-    import pycolmap
-
-    rec = pycolmap.Reconstruction(str(model_dir))
-    out = {}
-    for image in rec.images.values():
-        pose = image.cam_from_world() if callable(image.cam_from_world) else image.cam_from_world
-        out[Path(image.name).name] = np.asarray(pose.inverse().translation)
-    return out
+    return {Path(view.name).name: view.center for view in read_model(model_dir)}
 
 
 def evaluate(workdir: str | os.PathLike[str], sitedir: str | os.PathLike[str], classes: ClassTable | None = None,

@@ -83,8 +83,8 @@ def import_reconstruction(
     scale_from: tuple[float, ...] | None = None,
 ) -> dict:
     """Import a model (and cloud) into WORKDIR; returns the report written to reconstruction.json."""
-    import pycolmap
 
+    from .cameras import open_reconstruction
     from .georef import read_geo_txt
     from .images import scan_images
 
@@ -93,11 +93,7 @@ def import_reconstruction(
     workdir = Path(workdir)
     if scale_from is not None:
         check_scale_from(scale_from)
-    try:
-        rec = pycolmap.Reconstruction(str(model_dir))
-    except Exception as exc:  # pycolmap raises plain RuntimeError/ValueError for any unreadable model
-        msg = str(exc).strip().splitlines()[-1] if str(exc).strip() else type(exc).__name__
-        raise InputError(f"{model_dir}: unreadable COLMAP model ({msg})") from None
+    rec = open_reconstruction(model_dir)
     registered = sorted(im.name for im in rec.images.values() if im.has_pose)
     if not registered:
         raise InputError(f"{model_dir}: the model has no registered images (no image with a pose)")
