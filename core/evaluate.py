@@ -4,6 +4,11 @@ Both sides are brought into the site's local frame through their geographic orig
 fitted to noisy GPS, so a few decimetres of offset are expected). Objects match by class and plan
 distance (nearest first, within `match_m`). The scale error is that of the similarity from the
 run's camera centres to the true ones.
+
+The ranking compares the action list (the report's order: the weakest category that moves an
+object first, then its energy at category 3) with the list the true objects would give, run
+through the same risk model with their true volumes, masses and lengths. Pairs that trade places
+are listed with the ratio of their true energies, so a swap of near-equals reads as such.
 """
 
 from __future__ import annotations
@@ -20,7 +25,8 @@ from .debris_table import read_table
 from .errors import InputError
 from .georef import LocalFrame, umeyama
 from .plyio import GeoOrigin, read_ply
-from .tables import ClassTable, load_classes
+from .risk import flies_from_category, kinetic_energy, missile_of, urgency
+from .tables import ClassTable, load_categories, load_classes
 
 
 def _to_site(points: np.ndarray, run_geo: GeoOrigin | None, site_geo: GeoOrigin, where: str) -> np.ndarray:
@@ -32,6 +38,44 @@ def _to_site(points: np.ndarray, run_geo: GeoOrigin | None, site_geo: GeoOrigin,
 
 def _camera_centres(model_dir: Path) -> dict[str, np.ndarray]:
     return {Path(view.name).name: view.center for view in read_model(model_dir)}
+
+
+def _ranking(objects: list[dict], rows: list[dict], truth: dict, classes: ClassTable, risk_meta: dict) -> dict | None:
+    """The run's action-list order of the matched objects against the order their truth gives."""
+    categories = load_categories()
+    design = categories[len(categories) // 2]
+    key = f"ke_cat{design.number}_J"
+    if len(objects) < 2 or not rows or key not in rows[0]:
+        return None
+    model = str(risk_meta.get("risk_model", "paper"))
+    distance = float(risk_meta.get("flight_distance_m", 10.0))
+    by_id = {r["id"]: r for r in rows}
+    by_name = {o["name"]: o for o in truth["objects"]}
+    run_key, true_key, true_ke = {}, {}, {}
+    for obj in objects:
+        row, true = by_id[obj["id"]], by_name[obj["truth"]]
+        debris = classes.by_name(true["class"])
+        mass = float(true["mass_kg"])
+        missile = missile_of(debris, float(true["envelope_volume_m3"]), mass, float(true["dimensions_m"]["length"]))
+        ke = kinetic_energy(model, debris, mass, missile, design.lower_mps, distance)
+        true_ke[obj["truth"]] = ke
+        true_key[obj["truth"]] = urgency(flies_from_category(missile.u_flight_mps, categories), ke)
+        run_key[obj["truth"]] = urgency(row["flies_from_cat"], row[key])
+    run_order = sorted(run_key, key=lambda n: run_key[n])
+    true_order = sorted(true_key, key=lambda n: true_key[n])
+    position = {n: i for i, n in enumerate(run_order)}
+    swaps = []
+    for i, first in enumerate(true_order):
+        for second in true_order[i + 1 :]:
+            if position[first] > position[second]:
+                ratio = true_ke[first] / true_ke[second] if true_ke[second] > 0 else float("inf")
+                swaps.append({"should_be_first": first, "listed_first": second,
+                              "true_flies_from": [true_key[first][0] % 99, true_key[second][0] % 99],
+                              "run_flies_from": [run_key[first][0] % 99, run_key[second][0] % 99],
+                              "true_energy_ratio": round(ratio, 4)})  # fmt: skip
+    pairs = len(true_order) * (len(true_order) - 1) // 2
+    return {"risk_model": model, "run_order": run_order, "true_order": true_order,
+            "pairs_in_order": 1 - len(swaps) / pairs, "swaps": swaps}  # fmt: skip
 
 
 def evaluate(workdir: str | os.PathLike[str], sitedir: str | os.PathLike[str], classes: ClassTable | None = None,
@@ -107,6 +151,11 @@ def evaluate(workdir: str | os.PathLike[str], sitedir: str | os.PathLike[str], c
         result["label_accuracy"] = float(np.trace(confusion) / max(confusion.sum(), 1))
         result["points_compared"] = int(near.sum())
         result["plan_offset_m"] = float(np.hypot(*shift[:2]))
+    risk_path = workdir / "risk.ply"
+    if risk_path.is_file():
+        ranking = _ranking(objects, read_table(workdir / "debris.csv"), truth, classes, read_ply(risk_path).meta)
+        if ranking is not None:
+            result["ranking"] = ranking
     errors = [abs(o["volume_error"]) for o in objects]
     result["summary"] = {"matched": len(objects), "missed": len(missed), "false": len(false),
                          "median_abs_volume_error": float(np.median(errors)) if errors else None}  # fmt: skip

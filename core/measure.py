@@ -4,9 +4,16 @@ Steps, all on a grid of cell size GS in the ground-registered frame:
 1. Register the ground: RANSAC on the lowest background point of each coarse cell (so roofs of
    containers and vehicles do not pull it), least squares on all background points near that
    plane, then the smallest rotation that makes it z = 0. Heights are measured along its normal.
-2. Per cell and class: the top surface is the median of the points within `top_band_m` of the
+2. Per cell and class: the top surface is the median of the points within a band of the
    cell's highest point, re-centred twice on that median (side points seen by oblique views do
    not pull it down, and noise does not push it up); the ground is the same from the lowest.
+   For the ground and for flat or boxy tops the band is `top_band_m` or 2.5 times the cloud's
+   surface noise, whichever is wider; the noise is the median spread of the ground points
+   within a cell. A stereo cloud scatters a few centimetres, and with only a few points per
+   cell a narrower band makes each cell's top its highest point and its ground its lowest: the
+   plywood stack of a 16-view test site came out 29 % high that way, 3 % with the wide band.
+   Rods (pipes, girders) keep `top_band_m`: their top is a crest, and a wide band reaches down
+   their sides.
 3. Footprints: a location belongs to an object of class c when the nearest debris point is of
    class c and nearer than the nearest ground point. For objects with walls (boxes, sheets,
    beams) wall points (tilted more than 70 degrees) are left out, as they stand on the outline,
@@ -137,6 +144,19 @@ def validate_labelled(cloud: PointCloud, classes: ClassTable, where: str) -> Non
         raise InputError(f"{where}: class ids {unknown} are not in the class table ({classes.source})")
     if not (cls == 0).any():
         raise InputError(f"{where}: no ground: no points of class 0 (background) to register the ground on")
+
+
+def surface_noise(cell: np.ndarray, z: np.ndarray, min_points: int = 4) -> float:
+    """Median over cells (with `min_points` or more) of the spread of z within the cell; 0 if none."""
+    order = np.argsort(cell, kind="stable")
+    cs, zs = cell[order], z[order]
+    starts = np.flatnonzero(np.r_[True, cs[1:] != cs[:-1]])
+    counts = np.diff(np.r_[starts, len(cs)])
+    sums = np.add.reduceat(zs, starts)
+    centred = zs - np.repeat(sums / counts, counts)
+    var = np.add.reduceat(centred * centred, starts) / np.maximum(counts - 1, 1)
+    enough = counts >= min_points
+    return float(np.sqrt(np.median(var[enough]))) if enough.any() else 0.0
 
 
 def _group_stats(
@@ -472,7 +492,9 @@ def measure_cloud(
     square = np.ones((3, 3), bool)
 
     is_ground = cls == 0
-    g_cells, g_height, _, _ = _group_stats(grid.cell[is_ground], q[is_ground, 2], params.top_band_m, False)
+    noise = surface_noise(grid.cell[is_ground], q[is_ground, 2]) if is_ground.any() else 0.0
+    wide_band = max(params.top_band_m, 2.5 * noise)
+    g_cells, g_height, _, _ = _group_stats(grid.cell[is_ground], q[is_ground, 2], wide_band, False)
     occupied_debris = np.zeros(grid.shape, dtype=bool)
     occupied_debris.ravel()[np.unique(grid.cell[~is_ground])] = True
     site = _Site(
@@ -494,7 +516,9 @@ def measure_cloud(
         of_class = cls == debris.id
         if not of_class.any():
             continue
-        t_cells, t_top, t_std, t_count = _group_stats(grid.cell[of_class], q[of_class, 2], params.top_band_m, True)
+        # A rod's top is a crest, not a plane: a band as wide as the noise reaches down its sides.
+        t_band = params.top_band_m if debris.shape == "rod" else wide_band
+        t_cells, t_top, t_std, t_count = _group_stats(grid.cell[of_class], q[of_class, 2], t_band, True)
         top = grid.raster(t_cells, t_top)
         top_var = grid.raster(t_cells, t_std**2 / t_count, 0.0)
         occupied = np.zeros(grid.shape, dtype=bool)

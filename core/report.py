@@ -23,6 +23,7 @@ from .debris_table import read_table
 from .errors import InputError
 from .georef import LocalFrame
 from .plyio import GeoOrigin, read_ply
+from .risk import urgency
 from .tables import ClassTable, load_categories, load_classes
 
 STYLE = """
@@ -121,11 +122,7 @@ def write_report(workdir: str | os.PathLike[str], out: str | os.PathLike[str] | 
     run_info = json.loads((workdir / "run.json").read_text()) if (workdir / "run.json").is_file() else {}
     design = keys[len(keys) // 2] if keys else None  # category 3: the first "major hurricane"
 
-    def urgency(r: dict) -> tuple:
-        flies = int(r["flies_from_cat"]) or 99
-        return (flies, -float(r[design]) if design else 0.0)
-
-    ranked = sorted(rows, key=urgency)
+    ranked = sorted(rows, key=lambda r: urgency(r["flies_from_cat"], r[design] if design else 0.0))
     parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>Wind-borne debris report</title>"
              f"<style>{STYLE}</style></head><body>"]  # fmt: skip
     total_mass = sum(r["mass_kg"] for r in rows)

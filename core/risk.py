@@ -131,3 +131,12 @@ def flies_from_category(u_flight_mps: float, categories: tuple[Category, ...]) -
         if c.lower_mps >= u_flight_mps:
             return c.number
     return 0
+
+
+def urgency(flies_from_cat: int, design_ke_j: float) -> tuple[int, float]:
+    """Sort key of the action list: what flies in the weakest storm first, then the most energy.
+
+    Objects that no category moves (flies_from_cat 0) come last; `design_ke_j` is the energy at
+    the design category (category 3, the first major hurricane).
+    """
+    return (int(flies_from_cat) or 99, -float(design_ke_j))

@@ -1,8 +1,13 @@
 """The segmentation network: a ResNet-18 encoder (He et al. 2016) with a light FPN decoder.
 
 Built from torch.nn (torchvision does not import beside this torch build). About 11.2 M
-parameters in the encoder, as in the seed paper, plus 0.9 M in the decoder. Only the training
-script imports this module; inference runs the exported ONNX file with onnxruntime.
+parameters in the encoder, as in the seed paper, plus about 0.2 M in the decoder. Only the
+training script imports this module; inference runs the exported ONNX file with onnxruntime.
+
+The FPN stops at stride 4, which is too coarse for the debris that matters most here: a pipe is
+2 to 5 pixels wide in a survey image. Two U-Net style steps bring the stride-4 map back to full
+resolution, joined with the stem's stride-2 features and then with the image itself, so that thin
+objects keep their width instead of being smeared by a 4x bilinear upsample.
 """
 
 from __future__ import annotations
@@ -30,14 +35,18 @@ class BasicBlock(nn.Module):
         return F.relu(out + identity)
 
 
+def conv_bn_relu(inputs: int, outputs: int) -> nn.Sequential:
+    conv = nn.Conv2d(inputs, outputs, 3, 1, 1, bias=False)
+    return nn.Sequential(conv, nn.BatchNorm2d(outputs), nn.ReLU(inplace=True))
+
+
 class ResNet18Encoder(nn.Module):
-    """Returns the feature maps at strides 4, 8, 16 and 32 (64, 128, 256, 512 channels)."""
+    """Returns the feature maps at strides 2 (the stem, 64 channels), 4, 8, 16 and 32 (64 to 512)."""
 
     def __init__(self) -> None:
         super().__init__()
-        self.stem = nn.Sequential(
-            nn.Conv2d(3, 64, 7, 2, 3, bias=False), nn.BatchNorm2d(64), nn.ReLU(inplace=True), nn.MaxPool2d(3, 2, 1)
-        )
+        self.stem = nn.Sequential(nn.Conv2d(3, 64, 7, 2, 3, bias=False), nn.BatchNorm2d(64), nn.ReLU(inplace=True))
+        self.pool = nn.MaxPool2d(3, 2, 1)
         widths = (64, 128, 256, 512)
         layers = []
         inputs = 64
@@ -49,7 +58,8 @@ class ResNet18Encoder(nn.Module):
 
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
         x = self.stem(x)
-        features = []
+        features = [x]
+        x = self.pool(x)
         for layer in self.layers:
             x = layer(x)
             features.append(x)
@@ -57,23 +67,29 @@ class ResNet18Encoder(nn.Module):
 
 
 class SegNet(nn.Module):
-    """ResNet-18 + FPN: per-pixel logits (N, classes, H, W) for inputs whose sides divide by 32."""
+    """ResNet-18 + FPN + full-resolution refinement: logits (N, classes, H, W); sides must divide by 32."""
 
     def __init__(self, n_classes: int, width: int = 96) -> None:
         super().__init__()
         self.encoder = ResNet18Encoder()
         self.lateral = nn.ModuleList(nn.Conv2d(c, width, 1) for c in (64, 128, 256, 512))
-        self.smooth = nn.Sequential(
-            nn.Conv2d(width, width, 3, 1, 1, bias=False), nn.BatchNorm2d(width), nn.ReLU(inplace=True)
-        )
-        self.head = nn.Conv2d(width, n_classes, 1)
+        self.smooth = conv_bn_relu(width, width)
+        self.reduce = nn.Conv2d(width, 48, 1)
+        self.stem_lateral = nn.Conv2d(64, 32, 1)
+        self.refine_half = conv_bn_relu(48 + 32, 24)
+        # No batch norm at full resolution: on the CPU it costs more than the convolution it follows.
+        self.refine_full = nn.Sequential(nn.Conv2d(24 + 3, 16, 3, 1, 1), nn.ReLU(inplace=True))
+        self.head = nn.Conv2d(16, n_classes, 1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        features = self.encoder(x)
+        stem, *features = self.encoder(x)
         top = self.lateral[3](features[3])
         for level in (2, 1, 0):
             top = F.interpolate(top, size=features[level].shape[-2:], mode="nearest") + self.lateral[level](
                 features[level]
             )
-        logits = self.head(self.smooth(top))
-        return F.interpolate(logits, size=x.shape[-2:], mode="bilinear", align_corners=False)
+        top = self.reduce(self.smooth(top))
+        top = F.interpolate(top, size=stem.shape[-2:], mode="bilinear", align_corners=False)
+        top = self.refine_half(torch.cat([top, self.stem_lateral(stem)], 1))
+        top = F.interpolate(top, size=x.shape[-2:], mode="bilinear", align_corners=False)
+        return self.head(self.refine_full(torch.cat([top, x], 1)))

@@ -98,6 +98,7 @@ def main() -> None:
     width, height = (int(v) for v in args.resolution.lower().split("x"))
     (args.out / "specs").mkdir(parents=True, exist_ok=True)
     jobs = [("train", 1000 + k) for k in range(args.train)] + [("val", 5000 + k) for k in range(args.val)]
+    failed = 0
     for split, seed in jobs:
         spec_path = args.out / "specs" / f"{split}_{seed}.toml"
         if not spec_path.is_file():  # a spec already there is the record of a site rendered from it
@@ -107,8 +108,15 @@ def main() -> None:
             print(f"{split} site {seed}: done", flush=True)
             continue
         print(f"{split} site {seed} -> {site}", flush=True)
-        subprocess.run([sys.executable, str(REPO / "scripts" / "make_site.py"), str(spec_path), "-o", str(site),
-                        "--quiet"], check=True)  # fmt: skip
+        done = subprocess.run([sys.executable, str(REPO / "scripts" / "make_site.py"), str(spec_path), "-o", str(site),
+                               "--quiet"], capture_output=True, text=True)  # fmt: skip
+        if done.returncode != 0:
+            # A random draw can be unplaceable (too many large objects for the site); the next seed serves.
+            message = (done.stderr.strip().splitlines() or ["no message"])[-1]
+            print(f"{split} site {seed}: skipped: {message}", flush=True)
+            failed += 1
+    if failed:
+        print(f"{failed} of {len(jobs)} sites skipped")
 
 
 if __name__ == "__main__":

@@ -61,24 +61,64 @@ def load_pair(pair: tuple[Path, Path], long_side: int) -> tuple[np.ndarray, np.n
     return image, cv2.resize(label, size, interpolation=cv2.INTER_NEAREST)
 
 
-def augment(image: np.ndarray, label: np.ndarray, crop: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def fractal_noise(shape: tuple[int, int], rng: np.random.Generator, finest: int = 3) -> np.ndarray:
+    """Multi-octave value noise in [0, 1]: leaf clumps, shadows between them, twigs."""
+    h, w = shape
+    total = np.zeros(shape, np.float32)
+    weight_sum = 0.0
+    cell = finest
+    while cell < max(h, w):
+        grid = rng.random((h // cell + 2, w // cell + 2)).astype(np.float32)
+        total += cell**0.5 * cv2.resize(grid, (w + 2 * cell, h + 2 * cell), interpolation=cv2.INTER_CUBIC)[:h, :w]
+        weight_sum += cell**0.5
+        cell *= 2
+    total /= weight_sum
+    return (total - total.min()) / max(float(np.ptp(total)), 1e-6)
+
+
+def paste_canopy(image: np.ndarray, label: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Cover part of a view with a tree-like textured blob, labelled background.
+
+    The rendered sites have no trees, but real surveys do, and a canopy's mix of bright leaves and
+    dark gaps is what a network trained on bare ground mistakes for pipes and girders. A canopy
+    over debris hides it, so the pixels it covers become background.
+    """
+    h, w = label.shape
+    blob = cv2.GaussianBlur(fractal_noise((h, w), rng, finest=16), (0, 0), 4)
+    mask = blob > np.quantile(blob, rng.uniform(0.35, 0.9))
+    texture = fractal_noise((h, w), rng, finest=int(rng.integers(2, 5)))
+    hue = rng.uniform(60, 140)  # yellow-green to blue-green, in OpenCV's 0-360 float HSV
+    hsv = np.stack([np.full((h, w), hue, np.float32) + 20 * (texture - 0.5),
+                    np.clip(rng.uniform(0.3, 0.8) + 0.2 * (texture - 0.5), 0, 1),
+                    np.clip(rng.uniform(0.15, 0.45) + rng.uniform(0.3, 0.7) * (texture - 0.5), 0, 1)], -1)  # fmt: skip
+    canopy = (cv2.cvtColor(hsv.astype(np.float32), cv2.COLOR_HSV2RGB) * 255).astype(np.uint8)
+    image = np.where(mask[..., None], canopy, image)
+    return image, np.where(mask, 0, label).astype(label.dtype)
+
+
+def augment(
+    image: np.ndarray, label: np.ndarray, crop: int, rng: np.random.Generator, canopy_share: float = 0.25
+) -> tuple[np.ndarray, np.ndarray]:
     """One randomised view of a training pair: geometry, then photometry (never the labels' values)."""
+    # The window is cut at the source scale and only it is resized: resizing whole images cost
+    # more than the network's step on two cores.
     scale = float(np.exp(rng.uniform(np.log(0.6), np.log(1.6))))
     h, w = image.shape[:2]
-    size = (max(int(w * scale), crop), max(int(h * scale), crop))
-    image = cv2.resize(image, size, interpolation=cv2.INTER_LINEAR)
-    label = cv2.resize(label, size, interpolation=cv2.INTER_NEAREST)
-    # Crops centred on debris half of the time: debris is a few per cent of the pixels.
+    window = min(int(round(crop / scale)), h, w)
+    # Windows centred on debris most of the time: debris is a few per cent of the pixels.
     debris = np.argwhere(label > 0)
-    if len(debris) and rng.random() < 0.5:
+    if len(debris) and rng.random() < 0.6:
         cy, cx = debris[rng.integers(len(debris))]
-        y0 = int(np.clip(cy - crop // 2 + rng.integers(-crop // 4, crop // 4 + 1), 0, size[1] - crop))
-        x0 = int(np.clip(cx - crop // 2 + rng.integers(-crop // 4, crop // 4 + 1), 0, size[0] - crop))
+        jitter = window // 4
+        y0 = int(np.clip(cy - window // 2 + rng.integers(-jitter, jitter + 1), 0, h - window))
+        x0 = int(np.clip(cx - window // 2 + rng.integers(-jitter, jitter + 1), 0, w - window))
     else:
-        y0 = int(rng.integers(0, size[1] - crop + 1))
-        x0 = int(rng.integers(0, size[0] - crop + 1))
-    image = image[y0 : y0 + crop, x0 : x0 + crop]
-    label = label[y0 : y0 + crop, x0 : x0 + crop]
+        y0 = int(rng.integers(0, h - window + 1))
+        x0 = int(rng.integers(0, w - window + 1))
+    image = cv2.resize(image[y0 : y0 + window, x0 : x0 + window], (crop, crop), interpolation=cv2.INTER_LINEAR)
+    label = cv2.resize(label[y0 : y0 + window, x0 : x0 + window], (crop, crop), interpolation=cv2.INTER_NEAREST)
+    if rng.random() < canopy_share:
+        image, label = paste_canopy(image, label, rng)
     turns = int(rng.integers(4))
     image, label = np.rot90(image, turns), np.rot90(label, turns)
     if rng.random() < 0.5:
@@ -104,8 +144,20 @@ def augment(image: np.ndarray, label: np.ndarray, crop: int, rng: np.random.Gene
 
 
 def to_tensor(images: list[np.ndarray]) -> torch.Tensor:
-    batch = (np.stack(images) - MEAN) / STD
-    return torch.from_numpy(np.ascontiguousarray(batch.transpose(0, 3, 1, 2), dtype=np.float32))
+    """NCHW in channels-last memory, which oneDNN's CPU convolutions run about 20 % faster."""
+    batch = (np.stack(images).astype(np.float32) - MEAN) / STD
+    return torch.from_numpy(np.ascontiguousarray(batch, dtype=np.float32)).permute(0, 3, 1, 2)
+
+
+def dice_loss(logits: torch.Tensor, target: torch.Tensor, debris_ids: list[int]) -> torch.Tensor:
+    """Soft Dice over the debris classes: IoU is what is judged, and thin pipes are a tiny share of the pixels."""
+    probs = logits.softmax(1)
+    losses = []
+    for index in debris_ids:
+        p = probs[:, index]
+        t = (target == index).to(p.dtype)
+        losses.append(1 - (2 * (p * t).sum() + 1) / (p.sum() + t.sum() + 1))
+    return torch.stack(losses).mean()
 
 
 def evaluate(
@@ -152,7 +204,9 @@ def train(args: argparse.Namespace) -> None:
     weights = 1.0 / np.sqrt(np.maximum(pixel_counts / pixel_counts.sum(), 1e-4))
     weights = torch.tensor(weights / weights.mean(), dtype=torch.float32).to(args.device)
 
-    model = SegNet(len(class_ids)).to(args.device)
+    model = SegNet(len(class_ids)).to(args.device, memory_format=torch.channels_last)
+    debris_indices = [k for k, i in enumerate(class_ids) if i != 0]
+    monitor_pairs = val_pairs[:: max(1, args.val_stride)]
     optimiser = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=1e-4)
     args.out.mkdir(parents=True, exist_ok=True)
     last, best_path, log_path = args.out / "last.pt", args.out / "best.pt", args.out / "log.csv"
@@ -173,19 +227,23 @@ def train(args: argparse.Namespace) -> None:
         began = time.perf_counter()
         losses = []
         for step in range(args.steps):
-            lr = args.lr * 0.5 * (1 + math.cos(math.pi * min(1.0, (epoch * args.steps + step) / total_steps)))
+            done = epoch * args.steps + step
+            # The cosine follows whichever runs out first, steps or minutes, so a time-capped run still anneals.
+            progress = min(1.0, max(done / total_steps, (spent + time.perf_counter() - began) / budget))
+            lr = args.lr * 0.5 * (1 + math.cos(math.pi * progress)) * min(1.0, (done + 1) / 200)
             for group in optimiser.param_groups:
                 group["lr"] = lr
             picks = rng.integers(0, len(cache), size=args.batch)
-            views = [augment(*cache[i], args.crop, rng) for i in picks]
+            views = [augment(*cache[i], args.crop, rng, args.canopy) for i in picks]
             x = to_tensor([v[0] for v in views]).to(args.device)
             y = torch.from_numpy(np.stack([v[1] for v in views]).astype(np.int64)).to(args.device)
-            loss = F.cross_entropy(model(x), y, weight=weights)
+            logits = model(x)
+            loss = F.cross_entropy(logits, y, weight=weights) + args.dice * dice_loss(logits, y, debris_indices)
             optimiser.zero_grad()
             loss.backward()
             optimiser.step()
             losses.append(loss.item())
-        ious = evaluate(model, val_pairs, args.long_side, class_ids, args.device)
+        ious = evaluate(model, monitor_pairs, args.long_side, class_ids, args.device)
         debris = [ious[i] for i in class_ids if i != 0 and not math.isnan(ious[i])]
         miou = float(np.mean(debris)) if debris else 0.0
         spent += time.perf_counter() - began
@@ -206,7 +264,15 @@ def train(args: argparse.Namespace) -> None:
                          "val_sites": [str(s) for s in args.val], "images": len(train_pairs)}, best_path)  # fmt: skip
         save_atomic({"model": model.state_dict(), "optimiser": optimiser.state_dict(), "epoch": epoch, "best": best,
                      "seconds": spent}, last)  # fmt: skip
-    print(f"best held-out debris mIoU {best:.3f}; checkpoint {best_path}")
+    if best_path.is_file() and len(monitor_pairs) < len(val_pairs):
+        # Epochs are judged on a subset of the held-out images; the figure kept is over all of them.
+        state = torch.load(best_path, weights_only=False, map_location=args.device)
+        model.load_state_dict(state["model"])
+        ious = evaluate(model, val_pairs, args.long_side, class_ids, args.device)
+        state["ious"] = ious
+        state["miou"] = best = float(np.mean([ious[i] for i in class_ids if i != 0 and not math.isnan(ious[i])]))
+        save_atomic(state, best_path)
+    print(f"best held-out debris mIoU {best:.3f} over {len(val_pairs)} images; checkpoint {best_path}")
 
 
 def export(checkpoint: Path, out: Path) -> None:
@@ -260,6 +326,10 @@ def main() -> None:
     parser.add_argument("--crop", type=int, default=256)
     parser.add_argument("--long-side", type=int, default=800, help="image size the network learns and runs at")
     parser.add_argument("--lr", type=float, default=2e-3)
+    parser.add_argument("--dice", type=float, default=0.5, help="weight of the Dice term beside cross-entropy")
+    parser.add_argument("--canopy", type=float, default=0.25, help="share of crops with a tree-like distractor")
+    parser.add_argument("--val-stride", type=int, default=2,
+                        help="judge epochs on every n-th held-out image (the best on all)")  # fmt: skip
     parser.add_argument("--minutes", type=float, default=45.0, help="stop after this much training time")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--resume", action="store_true")

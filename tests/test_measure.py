@@ -134,3 +134,18 @@ def test_grid_size_changes_little():
         truth = truth_of(site, cloud, coarse.instance, obj.id)
         if truth.envelope_volume >= 0.5:
             assert obj.volume_m3 == pytest.approx(truth.envelope_volume, rel=0.05)
+
+
+def test_sparse_noisy_stereo_cloud_keeps_stacks_and_boxes_unbiased():
+    # A 16-view stereo cloud: about 3 points per 5 cm cell, 5 cm of noise. The top of a cell is
+    # then not its highest point, nor the ground its lowest (that made a stack 29 % high).
+    site = SyntheticSite((-4.0, 4.0, -3.5, 3.5), [GroundPlane(2.0, 40.0)], [
+        SiteObject("box", 4, -1.5, 1.5, 8 * FT, 4 * FT, 15 * 0.018, yaw_deg=20.0),
+        SiteObject("box", 2, 2.0, -1.0, 1.22, 1.12, 2.29, yaw_deg=65.0),
+    ])  # fmt: skip
+    cloud = sample_site(site, spacing=0.04, noise=0.05, seed=5)
+    result = measure_cloud(cloud, load_classes())
+    assert len(result.objects) == 2
+    for obj in result.objects:
+        true = truth_of(site, cloud, result.instance, obj.id)
+        assert obj.volume_m3 == pytest.approx(true.envelope_volume, rel=0.06), (obj.class_name, true.envelope_volume)

@@ -1,0 +1,146 @@
+"""The whole chain on the tiny site, rendered here: true labels, then the shipped network.
+
+The tiny spec is rendered at 800 x 600 with 16 views (two oblique passes) instead of its
+400 x 300 and 10: at 400 px the ground sample is 5.6 cm, coarser than the 5 cm measuring grid,
+and a 10-view cloud is too thin for volumes. Both runs share one reconstruction: the network run
+reuses the work folder, so only segmentation and the stages after it run again.
+"""
+
+import json
+import shutil
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import laspy
+import numpy as np
+import pytest
+
+from debris_twin.cli import main
+from debris_twin.georef import LocalFrame
+from debris_twin.plyio import GeoOrigin, read_ply
+from debris_twin.segment import DEFAULT_MODEL
+from debris_twin.tables import load_classes
+
+ROOT = Path(__file__).resolve().parents[1]
+CLASSES = load_classes()
+# Volume tolerances on a reconstructed cloud, per class. Stacks meet the measuring stage's 5 %;
+# rods (a 6 in pipe is 6 pixels wide here) and the toilet, whose walls the nadir-heavy flight
+# sees poorly (the walls' coverage is the reconstruction issue's open gap), get what the chain
+# delivers today, so that a regression shows.
+TOLERANCE = {"plywood": 0.06, "metal_girder": 0.2, "pvc_pipe": 0.2, "metal_pipe": 0.25, "portable_toilet": 0.25}
+
+
+def tiny_spec(out: Path) -> Path:
+    text = (ROOT / "scenes" / "tiny.toml").read_text()
+    for old, new in (("resolution = [400, 300]", "resolution = [800, 600]"), ("images = 10", "images = 16"),
+                     ("passes = 1", "passes = 2")):  # fmt: skip
+        assert old in text, f"scenes/tiny.toml no longer has {old!r}"
+        text = text.replace(old, new)
+    spec = out / "tiny_800.toml"
+    spec.write_text(text)
+    assert tomllib.loads(text)["camera"]["resolution"] == [800, 600]
+    return spec
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    pytest.importorskip("bpy")
+    base = tmp_path_factory.mktemp("tiny_run")
+    site = base / "site"
+    rendered = subprocess.run([sys.executable, str(ROOT / "scripts" / "make_site.py"), str(tiny_spec(base)), "-o",
+                               str(site), "--quiet"], capture_output=True, text=True, timeout=900)  # fmt: skip
+    assert rendered.returncode == 0, rendered.stderr[-2000:]
+    work = base / "work"
+    truth_run = ["run", str(site / "images"), "-o", str(work), "--truth-labels", str(site / "truth" / "labels"),
+                 "--no-render"]  # fmt: skip
+    assert main(truth_run) == 0
+    assert main(["evaluate", str(work), str(site)]) == 0
+    shutil.copytree(work, base / "truth_run", ignore=shutil.ignore_patterns("dense", "sfm", "database.db"))
+    result = {"site": site, "truth": base / "truth_run"}
+    if DEFAULT_MODEL.is_file():
+        assert main(["run", str(site / "images"), "-o", str(work), "--no-render"]) == 0
+        assert main(["evaluate", str(work), str(site)]) == 0
+        result["network"] = work
+    return result
+
+
+def evaluation(work: Path) -> dict:
+    return json.loads((work / "evaluation.json").read_text())
+
+
+def test_truth_labels_give_every_object_at_its_volume(runs):
+    result = evaluation(runs["truth"])
+    assert result["summary"] == {**result["summary"], "matched": 5, "missed": 0, "false": 0}
+    assert abs(result["scale_error"]) < 0.005 and result["camera_offset_m"] < 0.1
+    assert result["label_accuracy"] > 0.97
+    for obj in result["objects"]:
+        assert abs(obj["volume_error"]) < TOLERANCE[obj["class"]], obj
+
+
+def test_ranked_list_follows_the_truth(runs):
+    ranking = evaluation(runs["truth"])["ranking"]
+    assert len(ranking["run_order"]) == 5
+    # What to secure first is right; lower down only near-equals may trade places (two rods
+    # within their 20-25 % volume tolerances, or one whose lift-off speed sits on a category
+    # bound and moves to the category below).
+    assert ranking["run_order"][:3] == ranking["true_order"][:3]
+    for swap in ranking["swaps"]:
+        assert swap["true_energy_ratio"] < 1.5, swap
+    assert ranking["pairs_in_order"] >= 0.85
+
+
+def test_las_and_geojson_read_back_with_the_run_values(runs):
+    work, site = runs["truth"], runs["site"]
+    risk = read_ply(work / "risk.ply")
+    las = laspy.read(work / "site.laz")
+    assert las.header.point_count == len(risk)
+    code = np.asarray(las.classification)
+    cls = np.asarray(risk.points["class"])
+    for c in CLASSES.debris:
+        assert np.all(code[cls == c.id] == c.asprs_code)
+    assert np.isin(code[cls == 0], (1, 2)).all() and np.mean(code[cls == 0] == 2) > 0.8
+    for name in ("instance", "ke_cat1", "ke_cat3", "ke_cat5"):
+        np.testing.assert_array_equal(np.asarray(las[name]), risk.points[name])
+
+    rows = {int(r["id"]): r for r in _csv(work / "debris.csv")}
+    features = json.loads((work / "objects.geojson").read_text())["features"]
+    assert sorted(f["properties"]["id"] for f in features) == sorted(rows)
+    truth = json.loads((site / "truth" / "objects.json").read_text())
+    site_frame = LocalFrame.from_geo_origin(GeoOrigin(**truth["geo_origin"]))
+    by_name = {o["name"]: o for o in truth["objects"]}
+    matched = {o["id"]: by_name[o["truth"]] for o in evaluation(work)["objects"]}
+    for feature in features:
+        props = feature["properties"]
+        row = rows[props["id"]]
+        for key in ("volume_m3", "mass_kg", "ke_cat1_J", "ke_cat5_J", "flies_from_cat"):
+            assert props[key] == pytest.approx(float(row[key]), rel=1e-9), key
+        # The footprint, in WGS84, lies where the object is.
+        lon, lat = np.asarray(feature["geometry"]["coordinates"][0]).T
+        east, north, _ = site_frame.enu_from_geodetic(lat, lon, np.zeros_like(lat)).T
+        true_xy = np.asarray(matched[props["id"]]["pose"]["position_m"][:2])
+        assert np.hypot(east.mean() - true_xy[0], north.mean() - true_xy[1]) < 0.5
+
+
+def _csv(path: Path) -> list[dict]:
+    import csv
+
+    with open(path, newline="") as handle:
+        return list(csv.DictReader(handle))
+
+
+@pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no shipped model yet (scripts/train_segmenter.py)")
+def test_shipped_network_finds_the_objects(runs):
+    result = evaluation(runs["network"])
+    state = json.loads((runs["network"] / "run.json").read_text())
+    assert state["labels"] == f"network {DEFAULT_MODEL.name}"
+    # Every object over 0.1 m3 found (the end-to-end target), nothing invented that is larger.
+    true_large = {o["truth"] for o in evaluation(runs["truth"])["objects"] if o["true_volume_m3"] > 0.1}
+    assert not true_large & set(result["missed"])
+    rows = {int(r["id"]): r for r in _csv(runs["network"] / "debris.csv")}
+    assert all(float(rows[i]["volume_m3"]) < 0.1 for i in result["false_objects"]), result["false_objects"]
+    assert result["label_accuracy"] > 0.95
+    for obj in result["objects"]:
+        if obj["class"] == "plywood":
+            assert abs(obj["volume_error"]) < 0.1, obj
