@@ -1,12 +1,14 @@
 """`debris-twin` command line: one subcommand per stage, each in its own cli_* module.
 
 Every expected failure is a DebrisTwinError, printed as one line naming the file and the problem,
-with a non-zero exit code; tracebacks are for bugs only.
+with a non-zero exit code; tracebacks are for bugs only. The system's refusals (a full disk, a
+folder that cannot be written, a path through a file) are one line too, with exit code 3.
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import sys
 from collections.abc import Sequence
@@ -52,6 +54,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except DebrisTwinError as exc:
         print(f"debris-twin {args.command}: error: {exc}", file=sys.stderr)
         return exc.exit_code
+    except OSError as exc:
+        reason = "disk full" if exc.errno == errno.ENOSPC else (exc.strerror or str(exc))
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"debris-twin {args.command}: error: {where}{reason} (outputs written before are kept)", file=sys.stderr)
+        return 3
     except KeyboardInterrupt:
         print(f"debris-twin {args.command}: interrupted", file=sys.stderr)
         return 130

@@ -149,6 +149,8 @@ def run(args: argparse.Namespace) -> int:
             code = subprocess.run(command, check=False).returncode
         else:
             code = stage_main(command)
+        if code == 130:
+            raise KeyboardInterrupt  # the stage was interrupted: stop the run the same way
         if code != 0:
             raise DebrisTwinError(f"stage {name} failed (exit {code}); fix it and rerun: finished stages are kept")
         timings[name] = round(time.perf_counter() - began, 2)

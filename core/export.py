@@ -79,9 +79,12 @@ def ground_flags(xyz: np.ndarray, cls: np.ndarray, cell: float = 0.25, window_m:
                  tolerance: float = 0.25) -> np.ndarray:  # fmt: skip
     """Background points on the bare ground, not on a container, vehicle or frame standing on it.
 
-    The ground surface is the lowest background point per cell, then the minimum over a window wider
-    than a container, on the site tilted level by its ground plane; points within `tolerance` of it
-    are ground (the progressive morphological filter of Zhang et al. 2003, in one step).
+    The ground surface is a low value per cell, then a low value over a window wider than a
+    container, on the site tilted level by its ground plane; points within `tolerance` of it are
+    ground (the progressive morphological filter of Zhang et al. 2003, in one step). A stereo
+    cloud has points tens of centimetres below the ground, and the plain minimum of the filter
+    follows them down until hardly anything is ground: the cell takes its 10th percentile, cells
+    far below their neighbours are dropped, and the window takes its 5th percentile.
     """
     from scipy import ndimage
 
@@ -96,12 +99,17 @@ def ground_flags(xyz: np.ndarray, cls: np.ndarray, cell: float = 0.25, window_m:
     q = (pts - plane.point) @ plane.rotation_to_horizontal().T
     ix = np.floor((q[:, 0] - q[:, 0].min()) / cell).astype(np.int64)
     iy = np.floor((q[:, 1] - q[:, 1].min()) / cell).astype(np.int64)
-    lowest = np.full((iy.max() + 1, ix.max() + 1), np.inf)
-    np.minimum.at(lowest, (iy, ix), q[:, 2])
+    shape = (iy.max() + 1, ix.max() + 1)
+    flat = iy * shape[1] + ix
+    order = np.lexsort((q[:, 2], flat))
+    starts = np.flatnonzero(np.r_[True, flat[order][1:] != flat[order][:-1]])
+    counts = np.diff(np.r_[starts, len(order)])
+    low = np.full(shape, np.inf)
+    low.ravel()[flat[order][starts]] = q[order[starts + (counts - 1) // 10], 2]
+    spikes = low < ndimage.median_filter(low, size=5, mode="nearest") - 2 * tolerance
+    low[spikes] = np.inf
     size = max(3, int(round(window_m / cell)) | 1)
-    surface = ndimage.minimum_filter(lowest, size=size, mode="nearest")
-    # Empty cells (inf) take their neighbourhood's surface.
-    surface = np.where(np.isfinite(surface), surface, np.nan)
+    surface = ndimage.percentile_filter(low, 5, size=size, mode="nearest")
     flags[background] = q[:, 2] - surface[iy, ix] <= tolerance
     return flags
 

@@ -54,3 +54,54 @@ def test_run_exports_read_back(run_dir):
     geojson = json.loads((work / "objects.geojson").read_text())
     assert len(geojson["features"]) == 12
     assert (work / "report.html").stat().st_size > 10_000
+
+
+def test_run_refuses_a_folder_without_images_and_an_unwritable_workdir(tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    assert main(["run", str(tmp_path / "empty"), "-o", str(tmp_path / "w"), "--truth-labels", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "no images" in err and str(tmp_path / "empty") in err
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    labels = str(DEMO / "truth" / "labels")
+    code = main(["run", str(DEMO / "images"), "-o", str(blocker / "work"), "--truth-labels", labels])
+    err = capsys.readouterr().err.strip()
+    assert code == 3 and err.count("\n") == 0 and str(blocker) in err, err
+
+
+def test_full_disk_then_interruption_keep_what_was_written_and_resume(run_dir, monkeypatch, capsys):
+    # Last in this file: it reruns stages in the shared work folder and leaves it whole again.
+    import errno
+    import os
+
+    import debris_twin.atomic
+    import debris_twin.cli_measure
+
+    work, args = run_dir
+    before = {name: (work / name).read_bytes() for name in ("debris.csv", "measured.ply", "run.json")}
+    os.utime(work / "labelled.ply")  # measure and everything after it must run again
+
+    def no_space(fd):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(debris_twin.atomic.os, "fsync", no_space)
+    capsys.readouterr()
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "disk full" in err and "stage measure failed" in err and "Traceback" not in err
+    monkeypatch.undo()
+    for name, data in before.items():
+        assert (work / name).read_bytes() == data, name  # untouched, not half-written
+    assert not list(work.glob(".*.tmp"))
+
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(debris_twin.cli_measure, "run", interrupted)
+    assert main(args) == 130
+    monkeypatch.undo()
+    capsys.readouterr()
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "reconstruct: up to date" in out and "project: up to date" in out and "measure: up to date" not in out
+    assert (work / "debris.csv").read_bytes() == before["debris.csv"]

@@ -16,6 +16,7 @@ from pathlib import Path
 import laspy
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from debris_twin.cli import main
 from debris_twin.georef import LocalFrame
@@ -52,6 +53,9 @@ def runs(tmp_path_factory):
     rendered = subprocess.run([sys.executable, str(ROOT / "scripts" / "make_site.py"), str(tiny_spec(base)), "-o",
                                str(site), "--quiet"], capture_output=True, text=True, timeout=900)  # fmt: skip
     assert rendered.returncode == 0, rendered.stderr[-2000:]
+    # A survey folder as users have them: one photo cut short by a failed copy.
+    good = (site / "images" / "0003.jpg").read_bytes()
+    (site / "images" / "0099.jpg").write_bytes(good[: len(good) // 3])
     work = base / "work"
     truth_run = ["run", str(site / "images"), "-o", str(work), "--truth-labels", str(site / "truth" / "labels"),
                  "--no-render"]  # fmt: skip
@@ -71,6 +75,8 @@ def evaluation(work: Path) -> dict:
 
 
 def test_truth_labels_give_every_object_at_its_volume(runs):
+    rejected = json.loads((runs["truth"] / "reconstruction.json").read_text())["rejected"]
+    assert list(rejected) == ["0099.jpg"] and len(json.loads((runs["truth"] / "run.json").read_text())["stages"]) == 6
     result = evaluation(runs["truth"])
     assert result["summary"] == {**result["summary"], "matched": 5, "missed": 0, "false": 0}
     assert abs(result["scale_error"]) < 0.005 and result["camera_offset_m"] < 0.1
@@ -100,15 +106,23 @@ def test_las_and_geojson_read_back_with_the_run_values(runs):
     cls = np.asarray(risk.points["class"])
     for c in CLASSES.debris:
         assert np.all(code[cls == c.id] == c.asprs_code)
-    assert np.isin(code[cls == 0], (1, 2)).all() and np.mean(code[cls == 0] == 2) > 0.8
+    # Background splits into ground (2) and the rest (1): the container's roof is not ground.
+    truth = json.loads((site / "truth" / "objects.json").read_text())
+    site_frame = LocalFrame.from_geo_origin(GeoOrigin(**truth["geo_origin"]))
+    local = site_frame.enu_from_geodetic(*LocalFrame.from_geo_origin(risk.geo).geodetic_from_enu(risk.xyz))
+    true_cloud = read_ply(site / "truth" / "cloud.ply")
+    _, nearest = cKDTree(true_cloud.xyz).query(local, workers=-1)
+    surface_of = {o["kind"]: o["id"] for o in truth["objects"]}
+    true_instance = np.asarray(true_cloud.points["instance"])[nearest]
+    assert np.isin(code[cls == 0], (1, 2)).all()
+    assert np.mean(code[(cls == 0) & (true_instance == surface_of["ground"])] == 2) > 0.85
+    assert np.mean(code[(cls == 0) & (true_instance == surface_of["container"])] == 2) < 0.05
     for name in ("instance", "ke_cat1", "ke_cat3", "ke_cat5"):
         np.testing.assert_array_equal(np.asarray(las[name]), risk.points[name])
 
     rows = {int(r["id"]): r for r in _csv(work / "debris.csv")}
     features = json.loads((work / "objects.geojson").read_text())["features"]
     assert sorted(f["properties"]["id"] for f in features) == sorted(rows)
-    truth = json.loads((site / "truth" / "objects.json").read_text())
-    site_frame = LocalFrame.from_geo_origin(GeoOrigin(**truth["geo_origin"]))
     by_name = {o["name"]: o for o in truth["objects"]}
     matched = {o["id"]: by_name[o["truth"]] for o in evaluation(work)["objects"]}
     for feature in features:
