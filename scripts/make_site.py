@@ -18,35 +18,10 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent  # the extension's root (manifest + __init__.py)
-PACKAGE = "debris_twin_extension"  # import name of the extension loaded from ROOT (as render_heatmaps.py)
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from blender_entry import PACKAGE, load_extension, script_args  # noqa: E402
+
 PROG = "make_site"
-
-
-def load_extension() -> object:
-    """Import the extension package from ROOT, so its relative imports (..core) resolve.
-
-    Inside Blender's own Python the extension's pure-Python wheels (plyfile) are not installed
-    unless the extension is: a wheel is a zip archive, so it is put on sys.path as it is.
-    """
-    try:
-        import plyfile  # noqa: F401
-    except ImportError:
-        sys.path.extend(str(p) for p in sorted((ROOT / "wheels").glob("*.whl")))
-    if PACKAGE not in sys.modules:
-        spec = importlib.util.spec_from_file_location(
-            PACKAGE, ROOT / "__init__.py", submodule_search_locations=[str(ROOT)]
-        )
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[PACKAGE] = module
-        spec.loader.exec_module(module)
-    return sys.modules[PACKAGE]
-
-
-def script_args(argv: Sequence[str]) -> list[str]:
-    """Blender passes its own arguments first; the script's come after '--'."""
-    argv = list(argv)
-    return argv[argv.index("--") + 1 :] if "--" in argv else argv[1:]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -19,21 +19,10 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent  # the extension's root (manifest + __init__.py)
-PACKAGE = "debris_twin_extension"  # import name for the extension when loaded from ROOT
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from blender_entry import PACKAGE, load_extension, script_args  # noqa: E402
+
 PROG = "render_heatmaps"
-
-
-def load_extension() -> object:
-    """Import the extension package from ROOT, so its relative imports (..core) resolve."""
-    if PACKAGE not in sys.modules:
-        spec = importlib.util.spec_from_file_location(
-            PACKAGE, ROOT / "__init__.py", submodule_search_locations=[str(ROOT)]
-        )
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[PACKAGE] = module
-        spec.loader.exec_module(module)
-    return sys.modules[PACKAGE]
 
 
 def _resolution(text: str) -> tuple[int, int]:
@@ -68,12 +57,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--categories", dest="categories_path", help="Saffir-Simpson table TOML (default built-in)")
     p.add_argument("--save-blend", action="store_true", help="also save OUTDIR/scene.blend")
     return p
-
-
-def script_args(argv: Sequence[str]) -> list[str]:
-    """Blender passes its own arguments first; the script's come after '--'."""
-    argv = list(argv)
-    return argv[argv.index("--") + 1 :] if "--" in argv else argv[1:]
 
 
 def run(args: argparse.Namespace) -> int:
