@@ -237,7 +237,11 @@ def train(args: argparse.Namespace) -> None:
             views = [augment(*cache[i], args.crop, rng, args.canopy) for i in picks]
             x = to_tensor([v[0] for v in views]).to(args.device)
             y = torch.from_numpy(np.stack([v[1] for v in views]).astype(np.int64)).to(args.device)
-            logits = model(x)
+            # bfloat16 autocast: on CPUs with AMX (and on GPUs) the convolutions run about 3x faster;
+            # the weights, the batch norm statistics and the loss stay in float32.
+            with torch.autocast(args.device.split(":")[0], dtype=torch.bfloat16, enabled=args.precision == "bf16"):
+                logits = model(x)
+            logits = logits.float()
             loss = F.cross_entropy(logits, y, weight=weights) + args.dice * dice_loss(logits, y, debris_indices)
             optimiser.zero_grad()
             loss.backward()
@@ -332,6 +336,8 @@ def main() -> None:
                         help="judge epochs on every n-th held-out image (the best on all)")  # fmt: skip
     parser.add_argument("--minutes", type=float, default=45.0, help="stop after this much training time")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--precision", choices=("bf16", "fp32"), default="bf16",
+                        help="training arithmetic (evaluation and export are float32)")  # fmt: skip
     parser.add_argument("--resume", action="store_true")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu",
                         help="torch device (default: cuda when there is one)")  # fmt: skip
