@@ -7,8 +7,12 @@
 A SITEDIR is what scripts/make_site.py writes: images/NNNN.jpg and truth/labels/NNNN.png. The
 validation sites must be other sites (other seeds) than the training ones; the log reports IoU per
 class on them after every epoch. Domain randomisation (scale, crop, flips, 90-degree turns, colour,
-gamma, blur, noise, JPEG) keeps the network from learning the renderer. Checkpoints are written
-every epoch (atomically), so `--resume` continues an interrupted run.
+gamma, blur, noise, JPEG, and tree-like canopy blobs over a quarter of the crops, which real
+surveys have and the rendered sites do not) keeps the network from learning the renderer. The loss
+is class-weighted cross-entropy plus a soft Dice term over the debris classes; the learning rate
+warms up, then follows a cosine over whichever runs out first, the epochs or `--minutes`. Steps run
+in bfloat16 autocast (about 3x faster on CPUs with AMX), evaluation and export in float32.
+Checkpoints are written every epoch (atomically), so `--resume` continues an interrupted run.
 """
 
 from __future__ import annotations
