@@ -7,9 +7,9 @@ Steps, all on a grid of cell size GS in the ground-registered frame:
 2. Per cell and class: the top surface is the median of the points within a band of the
    cell's highest point, re-centred twice on that median (side points seen by oblique views do
    not pull it down, and noise does not push it up); the ground is the same from the lowest.
-   For the ground and for flat or boxy tops the band is `top_band_m` or 2.5 times the cloud's
-   surface noise, whichever is wider; the noise is the median spread of the ground points
-   within a cell. A stereo cloud scatters a few centimetres, and with only a few points per
+   For the ground and for flat or boxy tops the band is `top_band_m` or `noise_band_sigmas` (2.5)
+   times the cloud's surface noise, whichever is wider; the noise is the median spread of the
+   ground points within a cell. A stereo cloud scatters a few centimetres, and with only a few points per
    cell a narrower band makes each cell's top its highest point and its ground its lowest: the
    plywood stack of a 16-view test site came out 29 % high that way, 3 % with the wide band.
    Rods (pipes, girders) keep `top_band_m`: their top is a crest, and a wide band reaches down
@@ -62,6 +62,7 @@ class MeasureParams:
     grid_size: float = 0.05
     ground: str = "local"  # "local" or "global"
     top_band_m: float = 0.03
+    noise_band_sigmas: float = 2.5  # the ground's and flat tops' band: at least this many noise sigmas
     ground_tolerance_m: float = 0.10
     coarse_cell_m: float = 0.5
     ring_gap_m: float = 0.10
@@ -493,7 +494,7 @@ def measure_cloud(
 
     is_ground = cls == 0
     noise = surface_noise(grid.cell[is_ground], q[is_ground, 2]) if is_ground.any() else 0.0
-    wide_band = max(params.top_band_m, 2.5 * noise)
+    wide_band = max(params.top_band_m, params.noise_band_sigmas * noise)
     g_cells, g_height, _, _ = _group_stats(grid.cell[is_ground], q[is_ground, 2], wide_band, False)
     occupied_debris = np.zeros(grid.shape, dtype=bool)
     occupied_debris.ravel()[np.unique(grid.cell[~is_ground])] = True

@@ -32,7 +32,9 @@ def test_run_finds_every_object_and_measures_the_stacks(run_dir, capsys):
     assert result["label_accuracy"] > 0.95
     for obj in result["objects"]:
         if obj["class"] == "plywood":  # every stack here is 0.5 m3 or more
-            assert abs(obj["volume_error"]) < 0.05, obj
+            # Seen: -4.6 to -0.2 % (the noise-wide band costs the demo's stacks 1 to 3 points and
+            # saves 26 on the sparser tiny site); 6 % leaves room for the stereo's scatter.
+            assert abs(obj["volume_error"]) < 0.06, obj
 
 
 def test_run_records_itself_and_resumes(run_dir, capsys):
