@@ -88,9 +88,11 @@ def evaluate(workdir: str | os.PathLike[str], sitedir: str | os.PathLike[str], c
     truth = json.loads(truth_path.read_text())
     site_geo = GeoOrigin(**truth["geo_origin"])
     rows = read_table(workdir / "debris.csv")
-    measured = read_ply(workdir / "measured.ply")
+    # risk.ply is measured.ply with the energies added: the same georeference, and the risk options.
+    run_path = workdir / "risk.ply" if (workdir / "risk.ply").is_file() else workdir / "measured.ply"
+    measured = read_ply(run_path)
     run_xyz = np.array([[r["x"], r["y"], r["z"]] for r in rows]).reshape(-1, 3)
-    run_site = _to_site(run_xyz, measured.geo, site_geo, str(workdir / "measured.ply")) if len(rows) else run_xyz
+    run_site = _to_site(run_xyz, measured.geo, site_geo, str(run_path)) if len(rows) else run_xyz
     true_objects = [o for o in truth["objects"] if o["is_debris"]]
 
     pairs = []
@@ -151,9 +153,8 @@ def evaluate(workdir: str | os.PathLike[str], sitedir: str | os.PathLike[str], c
         result["label_accuracy"] = float(np.trace(confusion) / max(confusion.sum(), 1))
         result["points_compared"] = int(near.sum())
         result["plan_offset_m"] = float(np.hypot(*shift[:2]))
-    risk_path = workdir / "risk.ply"
-    if risk_path.is_file():
-        ranking = _ranking(objects, read_table(workdir / "debris.csv"), truth, classes, read_ply(risk_path).meta)
+    if run_path.name == "risk.ply":
+        ranking = _ranking(objects, rows, truth, classes, measured.meta)
         if ranking is not None:
             result["ranking"] = ranking
     errors = [abs(o["volume_error"]) for o in objects]

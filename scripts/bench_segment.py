@@ -20,7 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from debris_twin.segment import DEFAULT_MODEL, list_images, load_segmenter, read_rgb, segment_image
+from debris_twin.segment import DEFAULT_MODEL, iou_per_class, list_images, load_segmenter, read_rgb, segment_image
 from debris_twin.tables import load_classes
 
 
@@ -57,31 +57,21 @@ def main() -> None:
               f"(target < 1 %)")  # fmt: skip
     if args.sites:
         ids = [c.id for c in classes.classes]
-        confusion = np.zeros((len(ids), len(ids)), np.int64)
-        n_images = 0
+        predicted, truth = [], []
         for site in args.sites:
             for path in list_images(site / "images"):
-                truth = cv2.imread(str(site / "truth" / "labels" / f"{path.stem}.png"), cv2.IMREAD_UNCHANGED)
-                if truth is None:
-                    raise SystemExit(f"{site / 'truth' / 'labels' / (path.stem + '.png')}: missing true labels")
+                label_path = site / "truth" / "labels" / f"{path.stem}.png"
+                true_labels = cv2.imread(str(label_path), cv2.IMREAD_UNCHANGED)
+                if true_labels is None:
+                    raise SystemExit(f"{label_path}: missing true labels")
                 labels, _ = segment_image(model, read_rgb(path), args.size, args.tile)
-                confusion += np.bincount(np.searchsorted(ids, truth.ravel()) * len(ids)
-                                         + np.searchsorted(ids, labels.ravel()),
-                                         minlength=len(ids) ** 2).reshape(len(ids), len(ids))  # fmt: skip
-                n_images += 1
-        ious = iou_per_class_from_confusion(confusion)
-        debris = [ious[k] for k, i in enumerate(ids) if i != 0]
-        print(f"held-out sites {', '.join(map(str, args.sites))} ({n_images} images):")
-        print("  IoU " + ", ".join(f"{classes[i].name} {ious[k]:.3f}" for k, i in enumerate(ids))
+                predicted.append(labels.ravel())
+                truth.append(true_labels.ravel())
+        ious = iou_per_class(np.concatenate(predicted), np.concatenate(truth), ids)
+        debris = [ious[i] for i in ids if i != 0]
+        print(f"held-out sites {', '.join(map(str, args.sites))} ({len(truth)} images):")
+        print("  IoU " + ", ".join(f"{classes[i].name} {ious[i]:.3f}" for i in ids)
               + f"; debris mean {np.nanmean(debris):.3f} (target >= 0.80)")
-
-
-def iou_per_class_from_confusion(confusion: np.ndarray) -> np.ndarray:
-    """Rows truth, columns prediction; NaN for a class in neither."""
-    hit = np.diag(confusion).astype(float)
-    union = confusion.sum(0) + confusion.sum(1) - hit
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(union > 0, hit / union, np.nan)
 
 
 if __name__ == "__main__":

@@ -184,6 +184,12 @@ def evaluate(
                          class_ids)  # fmt: skip
 
 
+def debris_miou(ious: dict[int, float], class_ids: list[int]) -> float:
+    """Mean IoU over the debris classes present in the held-out images (0 when none is)."""
+    debris = [ious[i] for i in class_ids if i != 0 and not math.isnan(ious[i])]
+    return float(np.mean(debris)) if debris else 0.0
+
+
 def save_atomic(obj: object, path: Path) -> None:
     tmp = path.with_suffix(path.suffix + ".tmp")
     torch.save(obj, tmp)
@@ -252,8 +258,7 @@ def train(args: argparse.Namespace) -> None:
             optimiser.step()
             losses.append(loss.item())
         ious = evaluate(model, monitor_pairs, args.long_side, class_ids, args.device)
-        debris = [ious[i] for i in class_ids if i != 0 and not math.isnan(ious[i])]
-        miou = float(np.mean(debris)) if debris else 0.0
+        miou = debris_miou(ious, class_ids)
         spent += time.perf_counter() - began
         row = {"epoch": epoch, "loss": float(np.mean(losses)), "lr": lr, "miou_debris": miou, "minutes": spent / 60,
                **{f"iou_{classes[i].name}": ious[i] for i in class_ids}}  # fmt: skip
@@ -278,7 +283,7 @@ def train(args: argparse.Namespace) -> None:
         model.load_state_dict(state["model"])
         ious = evaluate(model, val_pairs, args.long_side, class_ids, args.device)
         state["ious"] = ious
-        state["miou"] = best = float(np.mean([ious[i] for i in class_ids if i != 0 and not math.isnan(ious[i])]))
+        state["miou"] = best = debris_miou(ious, class_ids)
         save_atomic(state, best_path)
     print(f"best held-out debris mIoU {best:.3f} over {len(val_pairs)} images; checkpoint {best_path}")
 

@@ -19,6 +19,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from debris_twin.cli import main
+from debris_twin.debris_table import read_table
 from debris_twin.georef import LocalFrame
 from debris_twin.plyio import GeoOrigin, read_ply
 from debris_twin.segment import DEFAULT_MODEL
@@ -121,7 +122,7 @@ def test_las_and_geojson_read_back_with_the_run_values(runs):
     for name in ("instance", "ke_cat1", "ke_cat3", "ke_cat5"):
         np.testing.assert_array_equal(np.asarray(las[name]), risk.points[name])
 
-    rows = {int(r["id"]): r for r in _csv(work / "debris.csv")}
+    rows = {r["id"]: r for r in read_table(work / "debris.csv")}
     features = json.loads((work / "objects.geojson").read_text())["features"]
     assert sorted(f["properties"]["id"] for f in features) == sorted(rows)
     by_name = {o["name"]: o for o in truth["objects"]}
@@ -138,13 +139,6 @@ def test_las_and_geojson_read_back_with_the_run_values(runs):
         assert np.hypot(east.mean() - true_xy[0], north.mean() - true_xy[1]) < 0.5
 
 
-def _csv(path: Path) -> list[dict]:
-    import csv
-
-    with open(path, newline="") as handle:
-        return list(csv.DictReader(handle))
-
-
 @pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no shipped model yet (scripts/train_segmenter.py)")
 def test_shipped_network_finds_the_objects(runs):
     result = evaluation(runs["network"])
@@ -153,7 +147,7 @@ def test_shipped_network_finds_the_objects(runs):
     # Every object over 0.1 m3 found (the end-to-end target), nothing invented that is larger.
     true_large = {o["truth"] for o in evaluation(runs["truth"])["objects"] if o["true_volume_m3"] > 0.1}
     assert not true_large & set(result["missed"])
-    rows = {int(r["id"]): r for r in _csv(runs["network"] / "debris.csv")}
+    rows = {r["id"]: r for r in read_table(runs["network"] / "debris.csv")}
     assert all(float(rows[i]["volume_m3"]) < 0.1 for i in result["false_objects"]), result["false_objects"]
     assert result["label_accuracy"] > 0.95
     for obj in result["objects"]:
