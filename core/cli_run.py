@@ -135,6 +135,8 @@ def run(args: argparse.Namespace) -> int:
         ("report", ["report", str(work)], [work / "debris.csv", work / "renders"]),
     ]
     timings = state.get("timings", {})
+    # Known before any stage runs, so that the report stage can say what labelled the images.
+    state["labels"] = "truth" if args.truth_labels else f"network {model.name}"
     for number, (name, command, inputs) in enumerate(stages, start=1):
         if command is None:
             continue
@@ -171,7 +173,6 @@ def run(args: argparse.Namespace) -> int:
         peak_memory_mib=round(_peak_mib(), 1),
         total_s=round(sum(timings.values()), 1),
         input_checksums=_checksums(images),
-        labels="truth" if args.truth_labels else f"network {model.name}",
     )
     with atomic_write(state_path, "w") as handle:
         json.dump(state, handle, indent=2)

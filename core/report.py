@@ -102,6 +102,29 @@ def _category_plot(rows: list[dict], classes: ClassTable, keys: list[str]) -> st
     return uri
 
 
+def _labels_text(workdir: Path, run_info: dict, classes: ClassTable) -> str:
+    """What labelled the photos, and how well it does on held-out synthetic sites by its own account."""
+    labels = str(run_info.get("labels", ""))
+    if labels == "truth":
+        return ("Labels: the synthetic site's true masks, not the network (a validation run: what the geometry "
+                "alone achieves).")  # fmt: skip
+    summary_path = workdir / "masks" / "segment.json"
+    summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
+    accuracy = summary.get("model_accuracy")
+    name = html.escape(str(summary.get("model_version") or labels.removeprefix("network ") or "a network"))
+    if not accuracy:
+        return (f"Labels: the segmentation network {name}, whose accuracy this run cannot state (its model file "
+                "gives none). Check the list against the site.")  # fmt: skip
+    per_class = sorted(accuracy.get("iou", {}).items(), key=lambda kv: kv[1])
+    weakest = [f"{html.escape(classes.by_name(n).label)} {v:.2f}" for n, v in per_class
+               if n in {c.name for c in classes.debris}][:2]  # fmt: skip
+    return (f"Labels: the segmentation network {name}. On held-out synthetic sites it scores a mean IoU of "
+            f"{accuracy['miou_debris']:.2f} over the debris classes (1 is perfect), weakest on "
+            f"{' and '.join(weakest)}: objects of those classes may be missed, split or invented. Fusing the labels "
+            "of every view that sees a point makes the 3D labels better than this, but walk the site with the "
+            "list before relying on it.")  # fmt: skip
+
+
 def write_report(workdir: str | os.PathLike[str], out: str | os.PathLike[str] | None = None,
                  classes: ClassTable | None = None) -> Path:  # fmt: skip
     """Write WORKDIR/report.html (or `out`) from a work dir that has been through measure and risk."""
@@ -195,6 +218,7 @@ def write_report(workdir: str | os.PathLike[str], out: str | os.PathLike[str] | 
                  "is an upper bound: it assumes the whole object flies at the full wind speed. The flight model "
                  "(debris-twin risk --model flight) counts one sheet or pipe at its missile speed, only once it "
                  "can lift.</li>"
+                 f"<li>{_labels_text(workdir, run_info, classes)}</li>"
                  "<li>What the camera could not see is not in the twin: debris under other objects, inside "
                  "buildings or under trees is missed. Objects of one class that touch are counted as one.</li>"
                  "<li>Flight speeds assume nothing holds the object but its weight; ties and ballast raise them.</li>"

@@ -209,6 +209,23 @@ def segment_image(
     return labels, probs
 
 
+def stated_accuracy(metadata: dict) -> dict | None:
+    """The held-out IoU a model's metadata states: after its calibration when it has one, else as trained.
+
+    {"miou_debris": float, "iou": {class name: float}, "sites": [...]} or None when it states none
+    (a user's model need not).
+    """
+    calibration = metadata.get("calibration") or {}
+    held_out = metadata.get("held_out") or {}
+    if "miou_debris_after" in calibration:
+        return {"miou_debris": calibration["miou_debris_after"], "iou": calibration.get("iou_after", {}),
+                "sites": calibration.get("sites", [])}  # fmt: skip
+    if "miou_debris" in held_out:
+        return {"miou_debris": held_out["miou_debris"], "iou": held_out.get("iou", {}),
+                "sites": held_out.get("sites", [])}  # fmt: skip
+    return None
+
+
 def list_images(folder: Path) -> list[Path]:
     if not folder.is_dir():
         raise InputError(f"{folder}: no such folder of images")
@@ -275,6 +292,7 @@ def segment_folder(
         "run": run_key,
         "model": str(model.path),
         "model_version": model.metadata.get("version"),
+        "model_accuracy": stated_accuracy(model.metadata),
         "images": len(images),
         "segmented": done,
         "reused": reused,
@@ -298,3 +316,63 @@ def iou_per_class(predicted: np.ndarray, truth: np.ndarray, class_ids: list[int]
         union = np.count_nonzero(p | t)
         out[class_id] = float(np.count_nonzero(p & t) / union) if union else math.nan
     return out
+
+
+def fit_logit_bias(
+    log_probs: list[np.ndarray],
+    truths: list[np.ndarray],
+    class_ids: list[int],
+    max_bias: float = 3.0,
+    steps: tuple[float, ...] = (1.0, 0.5, 0.25),
+) -> tuple[np.ndarray, float]:
+    """Per-class offsets to the logits that maximise the mean IoU of the non-background classes.
+
+    A network trained with class-weighted loss learns the weighted class priors, so it labels too
+    many pixels as the rare classes; adding log-prior offsets corrects that after training. The
+    offsets are found by coordinate descent on held-out images (log_probs: C x H x W each, channel i
+    is class_ids[i]; truths: class ids H x W), within +-max_bias. Returns (offsets, mean IoU).
+    Pixels whose best class leads the second by more than 2 * max_bias cannot change and are
+    counted once, which keeps each trial to the uncertain few per cent.
+    """
+    n = len(class_ids)
+    lookup = np.full(256, -1, np.int64)
+    lookup[np.asarray(class_ids)] = np.arange(n)
+    fixed = np.zeros((n, n), np.int64)
+    uncertain_lp, uncertain_truth = [], []
+    for lp, truth in zip(log_probs, truths, strict=True):
+        flat = lp.reshape(n, -1).astype(np.float32)
+        t = lookup[truth.reshape(-1)]
+        if np.any(t < 0):
+            raise ValueError(f"truth holds class ids outside {class_ids}")
+        top2 = np.partition(flat, n - 2, axis=0)[n - 2 :]
+        sure = top2[1] - top2[0] > 2 * max_bias
+        fixed += np.bincount(t[sure] * n + np.argmax(flat[:, sure], axis=0), minlength=n * n).reshape(n, n)
+        uncertain_lp.append(flat[:, ~sure])
+        uncertain_truth.append(t[~sure])
+    lp_u = np.concatenate(uncertain_lp, axis=1)
+    t_u = np.concatenate(uncertain_truth)
+    scored = [k for k, c in enumerate(class_ids) if c != 0]
+
+    def score(bias: np.ndarray) -> float:
+        predicted = np.argmax(lp_u + bias[:, None], axis=0)
+        cm = fixed + np.bincount(t_u * n + predicted, minlength=n * n).reshape(n, n)
+        inter = np.diag(cm)
+        union = cm.sum(0) + cm.sum(1) - inter
+        iou = np.divide(inter, union, out=np.full(n, np.nan), where=union > 0)
+        return float(np.nanmean(iou[scored]))
+
+    bias = np.zeros(n)
+    best = score(bias)
+    for step in steps:
+        improved = True
+        while improved:
+            improved = False
+            for k in range(n):
+                for sign in (1.0, -1.0):
+                    trial = bias.copy()
+                    trial[k] = np.clip(trial[k] + sign * step, -max_bias, max_bias)
+                    value = score(trial)
+                    if value > best + 1e-6:
+                        best, bias, improved = value, trial, True
+    # Only differences between offsets matter; anchor the background at zero.
+    return (bias - bias[0]).astype(np.float32), best

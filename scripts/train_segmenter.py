@@ -288,6 +288,11 @@ def train(args: argparse.Namespace) -> None:
     print(f"best held-out debris mIoU {best:.3f} over {len(val_pairs)} images; checkpoint {best_path}")
 
 
+def site_names(folders: list[str] | None) -> list[str]:
+    """Site folder names (their seeds), not the paths of the machine that trained."""
+    return [Path(f).name for f in folders or []]
+
+
 def export(checkpoint: Path, out: Path) -> None:
     import onnx
 
@@ -311,11 +316,13 @@ def export(checkpoint: Path, out: Path) -> None:
         "std": STD.tolist(),
         "input_size": size,
         "stride": STRIDE,
-        "version": f"debris-twin segnet r18-fpn {time.strftime('%Y-%m-%d')}",
-        "architecture": "ResNet-18 encoder (torch.nn), FPN decoder width 96, bilinear upsampling",
-        "training_data": f"{state.get('images')} rendered images from synthetic sites {state.get('train_sites')}",
+        "version": f"debris-twin segnet r18-fpn-unet {time.strftime('%Y-%m-%d')}",
+        "architecture": "ResNet-18 encoder (torch.nn), FPN decoder width 96 to stride 4, "
+        "two U-Net steps to full resolution (stride-2 stem features, then the image)",
+        "training_data": f"{state.get('images')} rendered images of synthetic sites (scripts/make_training_sites.py), "
+        f"seeds {site_names(state.get('train_sites'))}",
         "held_out": {
-            "sites": state.get("val_sites"),
+            "sites": site_names(state.get("val_sites")),
             "iou": {classes[int(k)].name: v for k, v in state["ious"].items()},
             "miou_debris": state["miou"],
         },

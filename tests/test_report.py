@@ -27,3 +27,24 @@ def test_report_is_self_contained_and_ranked(tmp_path, capsys):
     expected = sorted(rows, key=lambda r: (int(r["flies_from_cat"]) or 99, -float(r["ke_cat3_J"])))
     assert ids == [r["id"] for r in expected]
     assert "Method and limits" in page and "Provenance" in page
+
+
+def test_report_says_what_labelled_the_photos_and_how_well(tmp_path):
+    import json
+
+    shutil.copy(ROOT / "scenes" / "demo_labelled.ply", tmp_path / "c.ply")
+    out = tmp_path / "out"
+    assert main(["measure", str(tmp_path / "c.ply"), "-o", str(out)]) == 0
+    assert main(["risk", str(out)]) == 0
+    (out / "run.json").write_text(json.dumps({"labels": "network segmenter.onnx"}))
+    (out / "masks").mkdir()
+    accuracy = {"miou_debris": 0.5504, "iou": {"background": 0.99, "metal_girder": 0.30, "portable_toilet": 0.64,
+                                               "pvc_pipe": 0.80, "plywood": 0.75, "metal_pipe": 0.27}}  # fmt: skip
+    (out / "masks" / "segment.json").write_text(json.dumps({"model_version": "segnet X", "model_accuracy": accuracy}))
+    assert main(["report", str(out)]) == 0
+    limits = (out / "report.html").read_text().split("Method and limits")[1]
+    assert "network segnet X" in limits and "mean IoU of 0.55" in limits
+    assert "weakest on Metal pipe 0.27 and Metal girder 0.30" in limits
+    (out / "run.json").write_text(json.dumps({"labels": "truth"}))
+    assert main(["report", str(out)]) == 0
+    assert "true masks, not the network" in (out / "report.html").read_text()

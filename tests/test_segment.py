@@ -1,6 +1,7 @@
 """Inference with onnxruntime on tiny models built here with onnx's helper, and the model contract."""
 
 import json
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -11,10 +12,11 @@ from onnx import TensorProto, helper, numpy_helper  # noqa: E402
 
 from debris_twin.cli import main  # noqa: E402
 from debris_twin.errors import InputError  # noqa: E402
-from debris_twin.segment import load_segmenter, segment_image  # noqa: E402
+from debris_twin.segment import fit_logit_bias, iou_per_class, load_segmenter, segment_image  # noqa: E402
 from debris_twin.tables import load_classes  # noqa: E402
 
 CLASSES = load_classes()
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _model(path, layers, in_channels=3, out_channels=6, metadata=None, in_type=TensorProto.FLOAT, fixed=None,
@@ -177,3 +179,52 @@ def test_cli_bad_input(tmp_path, capsys):
     assert "no images" in capsys.readouterr().err
     assert main(["segment", str(tmp_path / "empty"), "-o", str(tmp_path / "m"), "--model", str(tmp_path / "no")]) == 2
     assert "no such model file" in capsys.readouterr().err
+
+
+def _prior_shifted_log_probs(rng, shift):
+    """Log-probabilities of a noisy classifier whose rare classes got `shift` too much prior."""
+    truth = np.zeros((4, 60, 80), np.uint8)
+    for k, (r, c) in enumerate([(5, 5), (5, 45), (35, 5), (35, 45), (20, 25)], start=1):
+        truth[:, r : r + 12, c : c + 20] = k  # five rare classes, 240 of 4800 pixels each
+    logits = rng.normal(0, 1.0, (4, 6, 60, 80)) + 2.5 * (np.arange(6)[None, :, None, None] == truth[:, None])
+    logits[:, 1:] += shift
+    log_probs = logits - np.log(np.exp(logits).sum(axis=1, keepdims=True))
+    return list(log_probs.astype(np.float32)), list(truth)
+
+
+def _debris_miou(log_probs, truths, bias):
+    predicted = np.concatenate([np.argmax(lp + bias[:, None, None], axis=0).ravel() for lp in log_probs])
+    ious = iou_per_class(predicted, np.concatenate([t.ravel() for t in truths]), list(range(6)))
+    return np.mean([ious[k] for k in range(1, 6)])
+
+
+def test_logit_offsets_undo_an_inflated_prior():
+    log_probs, truths = _prior_shifted_log_probs(np.random.default_rng(1), shift=1.5)
+    before = _debris_miou(log_probs, truths, np.zeros(6))
+    bias, fitted = fit_logit_bias(log_probs, truths, list(range(6)))
+    assert bias[0] == 0 and bias.shape == (6,)
+    assert fitted == pytest.approx(_debris_miou(log_probs, truths, bias), abs=1e-9)
+    assert fitted > before + 0.05
+    assert fitted >= _debris_miou(log_probs, truths, np.array([0] + [-1.5] * 5)) - 1e-9  # beats the prior alone
+    # The same classifier without the inflated prior: its offsets are those less the 1.5.
+    fair, _ = _prior_shifted_log_probs(np.random.default_rng(1), shift=0.0)
+    fair_bias, fair_fitted = fit_logit_bias(fair, truths, list(range(6)))
+    assert np.all(np.abs(bias[1:] - fair_bias[1:] + 1.5) <= 0.5), (bias, fair_bias)
+    assert fair_fitted == pytest.approx(fitted, abs=0.01)
+
+
+def test_calibrated_model_adds_its_offsets_to_the_logits(tmp_path):
+    from importlib.util import module_from_spec, spec_from_file_location
+
+    spec = spec_from_file_location("calibrate_segmenter", ROOT / "scripts" / "calibrate_segmenter.py")
+    calibrate = module_from_spec(spec)
+    spec.loader.exec_module(calibrate)
+    path = _linear_model(tmp_path, metadata={**IDENTITY_META, "input_size": 96})
+    bias = np.array([0, 0.4, -0.3, 0, 1.0, -2.0], np.float32)
+    proto = calibrate.with_logit_bias(path, bias, {**IDENTITY_META, "input_size": 96, "logit_bias": bias.tolist()})
+    onnx.save(proto, tmp_path / "cal.onnx")
+    plain, shifted = load_segmenter(path, CLASSES), load_segmenter(tmp_path / "cal.onnx", CLASSES)
+    assert shifted.metadata["logit_bias"] == pytest.approx(bias.tolist())
+    x = np.random.default_rng(0).random((1, 3, 8, 8), np.float32)
+    run = lambda m: m.session.run(None, {m.input_name: x})[0]  # noqa: E731
+    np.testing.assert_allclose(run(shifted), run(plain) + bias[None, :, None, None], atol=1e-6)

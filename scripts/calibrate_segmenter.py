@@ -1,0 +1,118 @@
+"""Correct a segmentation model's class priors on held-out sites: per-class offsets added to its logits.
+
+    python scripts/calibrate_segmenter.py MODEL.onnx --sites SITEDIR... -o CALIBRATED.onnx
+
+Training weights the rare debris classes up (inverse square root of their pixel share), so the
+network learns inflated priors for them and labels a rim of background around every object, and
+shadows and clutter, as debris. On the held-out images of --sites (other seeds than the training
+sites), `segment.fit_logit_bias` finds the offsets that maximise the debris mean IoU; they are
+baked into the graph as one Add after the logits, so every consumer of the model (the CLI, the
+add-on, a user's own runtime) gets the corrected labels. The metadata records the offsets, the
+sites and the IoU per class before and after on those sites. Needs the `dev` or `train` extra (onnx).
+Judge the result on sites not used here (`bench_segment.py --sites scenes/demo`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import onnx
+from onnx import helper, numpy_helper
+from tqdm import tqdm
+
+from debris_twin.segment import METADATA_KEY, fit_logit_bias, list_images, load_segmenter, read_rgb, segment_image
+from debris_twin.tables import load_classes
+
+
+def held_out_images(sites: list[Path]) -> list[tuple[Path, Path]]:
+    pairs = []
+    for site in sites:
+        for path in list_images(site / "images"):
+            label = site / "truth" / "labels" / f"{path.stem}.png"
+            if not label.is_file():
+                raise SystemExit(f"{label}: missing true labels")
+            pairs.append((path, label))
+    if not pairs:
+        raise SystemExit(f"no images under {', '.join(str(s) for s in sites)}")
+    return pairs
+
+
+def iou_from_labels(predicted: np.ndarray, truth: np.ndarray, class_ids: list[int]) -> list[float]:
+    n = max(class_ids) + 1
+    cm = np.bincount(truth.astype(np.int64) * n + predicted, minlength=n * n).reshape(n, n)
+    inter = np.diag(cm)[class_ids].astype(float)
+    union = (cm.sum(0) + cm.sum(1))[class_ids] - inter
+    return [float(i / u) if u else float("nan") for i, u in zip(inter, union, strict=True)]
+
+
+def with_logit_bias(model_path: Path, bias: np.ndarray, metadata: dict) -> onnx.ModelProto:
+    """The model with `logits + bias` as its output, same output name, and the given metadata."""
+    proto = onnx.load(str(model_path))
+    graph = proto.graph
+    output = graph.output[0].name
+    raw = f"{output}_before_bias"
+    for node in graph.node:
+        node.output[:] = [raw if name == output else name for name in node.output]
+    constant = f"{output}_class_bias"
+    graph.initializer.append(numpy_helper.from_array(bias.astype(np.float32).reshape(1, -1, 1, 1), constant))
+    graph.node.append(helper.make_node("Add", [raw, constant], [output], name="class_prior_correction"))
+    del proto.metadata_props[:]
+    helper.set_model_props(proto, {METADATA_KEY: json.dumps(metadata)})
+    onnx.checker.check_model(proto)
+    return proto
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("model", type=Path)
+    parser.add_argument("--sites", type=Path, nargs="+", required=True, help="held-out synthetic sites")
+    parser.add_argument("-o", "--out", type=Path, required=True)
+    parser.add_argument("--max-bias", type=float, default=3.0)
+    args = parser.parse_args()
+    classes = load_classes()
+    model = load_segmenter(args.model, classes)
+    class_ids = model.class_ids.tolist()
+    pairs = held_out_images(args.sites)
+    log_probs, truths, before = [], [], []
+    for image_path, label_path in tqdm(pairs, desc="held-out images", unit="image"):
+        labels, probs = segment_image(model, read_rgb(image_path))
+        log_probs.append(np.log(np.maximum(probs, 1e-8)))
+        truths.append(cv2.imread(str(label_path), cv2.IMREAD_UNCHANGED))
+        before.append(labels.ravel())
+    truth_all = np.concatenate([t.ravel() for t in truths])
+    iou_before = iou_from_labels(np.concatenate(before), truth_all, class_ids)
+    bias, _ = fit_logit_bias(log_probs, truths, class_ids, max_bias=args.max_bias)
+    after = [model.class_ids[np.argmax(lp + bias[:, None, None], axis=0)].ravel() for lp in log_probs]
+    iou_after = iou_from_labels(np.concatenate(after), truth_all, class_ids)
+    names = [classes[i].name for i in class_ids]
+    debris = [k for k, c in enumerate(class_ids) if c != 0]
+    metadata = dict(model.metadata)
+    previous = np.asarray(metadata.get("logit_bias", np.zeros(len(class_ids))), dtype=np.float32)
+    metadata["logit_bias"] = (previous + bias).round(4).tolist()
+    metadata["calibration"] = {
+        "sites": [s.name for s in args.sites],  # the seeds, not this machine's paths
+        "images": len(pairs),
+        "iou_before": dict(zip(names, np.round(iou_before, 4).tolist(), strict=True)),
+        "iou_after": dict(zip(names, np.round(iou_after, 4).tolist(), strict=True)),
+        "miou_debris_before": round(float(np.nanmean([iou_before[k] for k in debris])), 4),
+        "miou_debris_after": round(float(np.nanmean([iou_after[k] for k in debris])), 4),
+    }
+    proto = with_logit_bias(args.model, bias, metadata)
+    tmp = args.out.with_name(args.out.name + ".tmp")
+    onnx.save(proto, str(tmp))
+    os.replace(tmp, args.out)
+    cal = metadata["calibration"]
+    print(f"offsets {dict(zip(names, bias.round(2).tolist(), strict=True))}")
+    print(f"debris mean IoU on the calibration sites {cal['miou_debris_before']:.3f} -> {cal['miou_debris_after']:.3f}")
+    print(f"wrote {args.out} ({args.out.stat().st_size / 1e6:.1f} MB)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
