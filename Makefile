@@ -4,18 +4,22 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint bench addon clean
+.PHONY: demo demo-truth test lint bench addon clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet -e '.[dev,blender]'
 	touch $(STAMP)
 
-# The main job on the shipped demo site. Until a segmentation network that meets its accuracy bar
-# ships, the site's true labels stand in for the network's masks.
+# The main job on the shipped demo site with the shipped network, then the comparison with its truth.
 demo: $(STAMP)
-	$(BIN)/debris-twin run scenes/demo/images -o out/demo --truth-labels scenes/demo/truth/labels
+	$(BIN)/debris-twin run scenes/demo/images -o out/demo
 	$(BIN)/debris-twin evaluate out/demo scenes/demo
+
+# The same with the site's true masks in the network's place: what the geometry alone achieves.
+demo-truth: $(STAMP)
+	$(BIN)/debris-twin run scenes/demo/images -o out/demo_truth --truth-labels scenes/demo/truth/labels
+	$(BIN)/debris-twin evaluate out/demo_truth scenes/demo
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
