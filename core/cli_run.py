@@ -46,6 +46,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--geo", type=Path, default=None, help="OpenDroneMap geo.txt, passed to reconstruct")
     p.add_argument("--gcp", type=Path, default=None, help="ground control points, passed to reconstruct")
     p.add_argument("--max-image-size", type=int, default=None, help="passed to reconstruct")
+    p.add_argument("--dense-size", type=int, default=None, metavar="PX",
+                   help="passed to reconstruct: longest side of the dense images (default: from the GSD)")  # fmt: skip
+    p.add_argument("--mapper", choices=("incremental", "global"), default=None, help="passed to reconstruct")
     p.set_defaults(func=run)
     e = subparsers.add_parser(
         "evaluate",
@@ -116,7 +119,8 @@ def run(args: argparse.Namespace) -> int:
     masks = args.truth_labels or work / "masks"
 
     reconstruct = ["reconstruct", str(args.images), "-o", str(work)]
-    for flag, value in (("--geo", args.geo), ("--gcp", args.gcp), ("--max-image-size", args.max_image_size)):
+    for flag, value in (("--geo", args.geo), ("--gcp", args.gcp), ("--max-image-size", args.max_image_size),
+                        ("--dense-size", args.dense_size), ("--mapper", args.mapper)):  # fmt: skip
         if value is not None:
             reconstruct += [flag, str(value)]
     stages: list[tuple[str, list[str] | None, list[Path]]] = [

@@ -107,3 +107,19 @@ def test_full_disk_then_interruption_keep_what_was_written_and_resume(run_dir, m
     out = capsys.readouterr().out
     assert "reconstruct: up to date" in out and "project: up to date" in out and "measure: up to date" not in out
     assert (work / "debris.csv").read_bytes() == before["debris.csv"]
+
+
+def test_run_passes_the_reconstruction_options_on(tmp_path, monkeypatch):
+    import debris_twin.cli as cli
+
+    calls = []
+    monkeypatch.setattr(cli, "main", lambda argv: calls.append(list(argv)) or 0)
+    args = cli.build_parser().parse_args(["run", str(DEMO / "images"), "-o", str(tmp_path / "w"), "--truth-labels",
+                                      str(DEMO / "truth" / "labels"), "--no-render", "--dense-size", "1120",
+                                      "--mapper", "global", "--max-image-size", "1200"])  # fmt: skip
+    assert args.func(args) == 0
+    reconstruct = calls[0]
+    assert reconstruct[0] == "reconstruct"
+    for flag, value in (("--dense-size", "1120"), ("--mapper", "global"), ("--max-image-size", "1200")):
+        assert reconstruct[reconstruct.index(flag) + 1] == value
+    assert [c[0] for c in calls] == ["reconstruct", "project", "measure", "risk", "export", "report"]
