@@ -11,7 +11,9 @@ from debris_twin.tables import load_classes
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO = ROOT / "scenes" / "demo"
-BRIGHTON = ROOT.parent / "shared" / "data" / "brighton_beach" / "images"
+# Beside the repo, or where the shared data lives when the repo is cloned elsewhere (as CI does).
+_CANDIDATES = [base / "data" / "brighton_beach" / "images" for base in (ROOT.parent / "shared", Path("/work/shared"))]
+BRIGHTON = next((d for d in _CANDIDATES if d.is_dir()), _CANDIDATES[0])
 CLASSES = load_classes()
 # What the shipped model measures on the demo site (0.579, core/models/segmenter.md) less a margin:
 # a guard against breaking its preprocessing or calibration. The project's bar is 0.80 and this
