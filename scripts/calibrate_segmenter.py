@@ -26,7 +26,15 @@ import onnx
 from onnx import helper, numpy_helper
 from tqdm import tqdm
 
-from debris_twin.segment import METADATA_KEY, fit_logit_bias, list_images, load_segmenter, read_rgb, segment_image
+from debris_twin.segment import (
+    METADATA_KEY,
+    fit_logit_bias,
+    iou_per_class,
+    list_images,
+    load_segmenter,
+    read_rgb,
+    segment_image,
+)
 from debris_twin.tables import load_classes
 
 
@@ -41,14 +49,6 @@ def held_out_images(sites: list[Path]) -> list[tuple[Path, Path]]:
     if not pairs:
         raise SystemExit(f"no images under {', '.join(str(s) for s in sites)}")
     return pairs
-
-
-def iou_from_labels(predicted: np.ndarray, truth: np.ndarray, class_ids: list[int]) -> list[float]:
-    n = max(class_ids) + 1
-    cm = np.bincount(truth.astype(np.int64) * n + predicted, minlength=n * n).reshape(n, n)
-    inter = np.diag(cm)[class_ids].astype(float)
-    union = (cm.sum(0) + cm.sum(1))[class_ids] - inter
-    return [float(i / u) if u else float("nan") for i, u in zip(inter, union, strict=True)]
 
 
 def with_logit_bias(model_path: Path, bias: np.ndarray, metadata: dict) -> onnx.ModelProto:
@@ -86,22 +86,22 @@ def main() -> int:
         truths.append(cv2.imread(str(label_path), cv2.IMREAD_UNCHANGED))
         before.append(labels.ravel())
     truth_all = np.concatenate([t.ravel() for t in truths])
-    iou_before = iou_from_labels(np.concatenate(before), truth_all, class_ids)
+    iou_before = iou_per_class(np.concatenate(before), truth_all, class_ids)
     bias, _ = fit_logit_bias(log_probs, truths, class_ids, max_bias=args.max_bias)
     after = [model.class_ids[np.argmax(lp + bias[:, None, None], axis=0)].ravel() for lp in log_probs]
-    iou_after = iou_from_labels(np.concatenate(after), truth_all, class_ids)
+    iou_after = iou_per_class(np.concatenate(after), truth_all, class_ids)
     names = [classes[i].name for i in class_ids]
-    debris = [k for k, c in enumerate(class_ids) if c != 0]
+    debris = [i for i in class_ids if i != 0]
     metadata = dict(model.metadata)
     previous = np.asarray(metadata.get("logit_bias", np.zeros(len(class_ids))), dtype=np.float32)
     metadata["logit_bias"] = (previous + bias).round(4).tolist()
     metadata["calibration"] = {
         "sites": [s.name for s in args.sites],  # the seeds, not this machine's paths
         "images": len(pairs),
-        "iou_before": dict(zip(names, np.round(iou_before, 4).tolist(), strict=True)),
-        "iou_after": dict(zip(names, np.round(iou_after, 4).tolist(), strict=True)),
-        "miou_debris_before": round(float(np.nanmean([iou_before[k] for k in debris])), 4),
-        "miou_debris_after": round(float(np.nanmean([iou_after[k] for k in debris])), 4),
+        "iou_before": {classes[i].name: round(v, 4) for i, v in iou_before.items()},
+        "iou_after": {classes[i].name: round(v, 4) for i, v in iou_after.items()},
+        "miou_debris_before": round(float(np.nanmean([iou_before[i] for i in debris])), 4),
+        "miou_debris_after": round(float(np.nanmean([iou_after[i] for i in debris])), 4),
     }
     proto = with_logit_bias(args.model, bias, metadata)
     tmp = args.out.with_name(args.out.name + ".tmp")

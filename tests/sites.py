@@ -3,12 +3,23 @@
 from __future__ import annotations
 
 import functools
+from pathlib import Path
 
 import numpy as np
 
 from debris_twin.synthetic import GroundPlane, SiteObject, SyntheticSite, sample_site
 
 FT = 0.3048
+
+
+def brighton_beach() -> Path | None:
+    """The shared Brighton Beach survey: beside the repo, or in /work/shared for a clone elsewhere (CI)."""
+    here = Path(__file__).resolve().parents[1]
+    for base in (here.parent / "shared", Path("/work/shared")):
+        d = base / "data" / "brighton_beach"
+        if (d / "images").is_dir():
+            return d
+    return None
 
 
 def standard_objects(seed: int = 1) -> list[SiteObject]:

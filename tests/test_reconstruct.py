@@ -25,18 +25,9 @@ from debris_twin.mvs import read_colmap_array
 from debris_twin.plyio import PointCloud, read_ply, write_ply
 from debris_twin.project import read_depth_map
 from debris_twin.reconstruct import ReconstructOptions, focal_prior, reconstruct, with_options
+from sites import brighton_beach
 
-
-def _brighton() -> Path | None:
-    here = Path(__file__).resolve().parents[1]
-    for base in (here.parent / "shared", Path("/work/shared")):
-        d = base / "data" / "brighton_beach"
-        if (d / "images").is_dir():
-            return d
-    return None
-
-
-BRIGHTON = _brighton()
+BRIGHTON = brighton_beach()
 pytestmark = pytest.mark.skipif(BRIGHTON is None, reason="shared/data/brighton_beach is not here")
 SUBSET = ["DJI_0019.JPG", "DJI_0020.JPG", "DJI_0021.JPG", "DJI_0026.JPG", "DJI_0027.JPG", "DJI_0028.JPG",
           "DJI_0032.JPG", "DJI_0033.JPG"]  # fmt: skip

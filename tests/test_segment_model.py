@@ -8,12 +8,11 @@ import pytest
 
 from debris_twin.segment import DEFAULT_MODEL, iou_per_class, list_images, load_segmenter, read_rgb, segment_image
 from debris_twin.tables import load_classes
+from sites import brighton_beach
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO = ROOT / "scenes" / "demo"
-# Beside the repo, or where the shared data lives when the repo is cloned elsewhere (as CI does).
-_CANDIDATES = [base / "data" / "brighton_beach" / "images" for base in (ROOT.parent / "shared", Path("/work/shared"))]
-BRIGHTON = next((d for d in _CANDIDATES if d.is_dir()), _CANDIDATES[0])
+BRIGHTON = brighton_beach()
 CLASSES = load_classes()
 # What the shipped model measures on the demo site (0.579, core/models/segmenter.md) less a margin:
 # a guard against breaking its preprocessing or calibration. The project's bar is 0.80 and this
@@ -56,10 +55,10 @@ def test_shipped_model_on_the_held_out_demo_site(model):
     assert np.mean(debris) >= DEMO_MIOU_FLOOR, {CLASSES[c].name: round(v, 3) for c, v in ious.items()}
 
 
-@pytest.mark.skipif(not BRIGHTON.is_dir(), reason="the shared Brighton Beach survey is not beside the repo")
+@pytest.mark.skipif(BRIGHTON is None, reason="the shared Brighton Beach survey is not beside the repo")
 def test_few_false_alarms_on_a_real_park_without_debris(model):
     debris = total = 0
-    for path in list_images(BRIGHTON):
+    for path in list_images(BRIGHTON / "images"):
         labels, _ = segment_image(model, read_rgb(path))
         debris += int(np.count_nonzero(labels))
         total += labels.size
