@@ -32,7 +32,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--max-image-size", type=int, default=d.max_image_size, metavar="PX",
                    help="longest image side for feature extraction (default %(default)s)")  # fmt: skip
     p.add_argument("--max-features", type=int, default=d.max_features, metavar="N",
-                   help="SIFT features per image (default %(default)s)")  # fmt: skip
+                   help="SIFT keypoints per image before orientation assignment (default %(default)s)")  # fmt: skip
     p.add_argument("--matcher", choices=MATCHERS, default=d.matcher,
                    help="auto: exhaustive up to 60 images, then spatial from GPS (default %(default)s)")  # fmt: skip
     p.add_argument("--mapper", choices=MAPPERS, default=d.mapper, help="SfM mapper (default %(default)s)")
@@ -58,6 +58,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="accept images from several cameras, each with its own intrinsics")  # fmt: skip
     p.add_argument("--mvs-sources", type=int, default=MvsOptions.max_sources, metavar="N",
                    help="source views per depth map (default %(default)s)")  # fmt: skip
+    p.add_argument("--workers", type=int, default=d.workers, metavar="N",
+                   help="processes for the CPU stereo (default: one per core)")
     p.add_argument("--seed", type=int, default=d.seed, help="random seed (default %(default)s)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("-v", "--verbose", action="store_true", help="show COLMAP's log")
@@ -90,7 +92,8 @@ def run_reconstruct(args: argparse.Namespace) -> int:
         mapper=args.mapper, dense=args.dense, dense_size=args.dense_size, target_grid=args.target_grid,
         geo=args.geo, gcp=args.gcp, scale_from=tuple(args.scale_from) if args.scale_from else None,
         gps_threshold=args.gps_threshold, camera_model=args.camera_model, refine_focal=args.refine_focal,
-        allow_mixed_cameras=args.allow_mixed_cameras, seed=args.seed, mvs_max_sources=args.mvs_sources,
+        allow_mixed_cameras=args.allow_mixed_cameras, seed=args.seed, workers=args.workers,
+        mvs_max_sources=args.mvs_sources,
     )  # fmt: skip
     result = reconstruct(args.images, args.workdir, options, progress=not args.no_progress, verbose=args.verbose)
     for warning in result.warnings:

@@ -49,6 +49,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--dense-size", type=int, default=None, metavar="PX",
                    help="passed to reconstruct: longest side of the dense images (default: from the GSD)")  # fmt: skip
     p.add_argument("--mapper", choices=("incremental", "global"), default=None, help="passed to reconstruct")
+    p.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="passed to reconstruct: processes for the CPU stereo (default: one per core)")  # fmt: skip
     p.set_defaults(func=run)
     e = subparsers.add_parser(
         "evaluate",
@@ -120,7 +122,8 @@ def run(args: argparse.Namespace) -> int:
 
     reconstruct = ["reconstruct", str(args.images), "-o", str(work)]
     for flag, value in (("--geo", args.geo), ("--gcp", args.gcp), ("--max-image-size", args.max_image_size),
-                        ("--dense-size", args.dense_size), ("--mapper", args.mapper)):  # fmt: skip
+                        ("--dense-size", args.dense_size), ("--mapper", args.mapper),
+                        ("--workers", args.workers)):  # fmt: skip
         if value is not None:
             reconstruct += [flag, str(value)]
     stages: list[tuple[str, list[str] | None, list[Path]]] = [

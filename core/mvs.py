@@ -198,11 +198,9 @@ class _RefStats:
         self.inv_std = 1.0 / np.maximum(self.std, 1e-3)
 
 
-def _ncc(ref: _RefStats, warped2: np.ndarray, r: int) -> np.ndarray:
-    """Zero-mean NCC of the warped source (channel 0; channel 1 is 1 inside the source image) against
-    the reference; -1 where the window is not wholly inside the source."""
-    warped = np.ascontiguousarray(warped2[..., 0])
-    inside = _box(np.ascontiguousarray(warped2[..., 1]), r)
+def _ncc(ref: _RefStats, warped: np.ndarray, inside: np.ndarray, r: int) -> np.ndarray:
+    """Zero-mean NCC of the warped source against the reference; -1 where `inside` (whether the
+    window is wholly inside the source) is False."""
     mw = _box(warped, r)
     mww = _box(warped * warped, r)
     mrw = _box(ref.img * warped, r)
@@ -211,8 +209,17 @@ def _ncc(ref: _RefStats, warped2: np.ndarray, r: int) -> np.ndarray:
     num = mrw - ref.mean * mw
     num *= ref.inv_std
     num /= np.sqrt(var_w)
-    num[inside < 0.999] = -1.0
+    num[~inside] = -1.0
     return np.clip(num, -1.0, 1.0, out=num)
+
+
+def _window_inside(weight: np.ndarray, r: int) -> np.ndarray:
+    """Whether the whole (2r+1)^2 window samples the source: its bilinear in-image weight (1 inside,
+    falling to 0 over the pixel beyond the edge) at least 0.999 everywhere in it."""
+    import cv2
+
+    ok = (weight >= 0.999).astype(np.uint8)
+    return cv2.erode(ok, np.ones((2 * r + 1, 2 * r + 1), np.uint8), borderType=cv2.BORDER_REFLECT).view(bool)
 
 
 class _TopK:
@@ -252,8 +259,8 @@ class _Level:
         self.Kr = _scaled_K(ref.K, self.w / ref.width, self.h / ref.height)
         self.stats = _RefStats(ref_img, r)
         self.r = r
-        # Channel 1 of each source is ones, so that one warp also says where the source image ends.
-        self.src_imgs = [np.dstack([img, np.ones_like(img)]) for img in src_imgs]
+        self.src_imgs = src_imgs
+        self._src_pairs: list[np.ndarray] | None = None
         kr_inv = np.linalg.inv(self.Kr)
         self.M, self.b, self.sizes = [], [], []
         for s, img in zip(srcs, src_imgs, strict=True):
@@ -285,23 +292,27 @@ class _Level:
     def cost_plane(self, rho: float, k: int) -> np.ndarray:
         import cv2
 
+        if self._src_pairs is None:
+            # Channel 1 of each source is ones, so that one warp also says where the source image ends.
+            self._src_pairs = [np.dstack([img, np.ones_like(img)]) for img in self.src_imgs]
         top = _TopK(k)
         shift_in = np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1.0]])
         shift_out = np.array([[1, 0, -0.5], [0, 1, -0.5], [0, 0, 1.0]])
-        for M, b, img in zip(self.M, self.b, self.src_imgs, strict=True):
+        for M, b, img in zip(self.M, self.b, self._src_pairs, strict=True):
             H = M.copy()
             H[:, 2] += rho * b
             H = shift_out @ H @ shift_in
             warped = cv2.warpPerspective(img, H, (self.w, self.h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                          borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)  # fmt: skip
-            top.add(_ncc(self.stats, warped, self.r))
+            top.add(_ncc(self.stats, np.ascontiguousarray(warped[..., 0]),
+                         _window_inside(np.ascontiguousarray(warped[..., 1]), self.r), self.r))  # fmt: skip
         return top.mean()
 
     def cost_pixels(self, rho: np.ndarray, k: int) -> np.ndarray:
         import cv2
 
         top = _TopK(k)
-        for M, b, img in zip(self.M, self.b, self.src_imgs, strict=True):
+        for M, b, img, (ws, hs) in zip(self.M, self.b, self.src_imgs, self.sizes, strict=True):
             z = rho * np.float32(b[2])
             z += self._Mp(M, 2)
             u = rho * np.float32(b[0])
@@ -314,7 +325,11 @@ class _Level:
             v -= 0.5
             u[z <= 0] = -1e6
             warped = cv2.remap(img, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
-            top.add(_ncc(self.stats, warped, self.r))
+            # The bilinear weight that falls inside the source, from the sample position: what a warped
+            # plane of ones would give, without warping one.
+            weight = np.minimum(1.0 + np.minimum(u, (ws - 1) - u), 1.0)
+            np.minimum(weight, 1.0 + np.minimum(v, (hs - 1) - v), out=weight)
+            top.add(_ncc(self.stats, warped, _window_inside(weight, self.r), self.r))
         return top.mean()
 
 
@@ -408,6 +423,13 @@ def sweep_view(ref: DenseView, srcs: list[DenseView], ref_img: np.ndarray, src_i
 # --- Geometric consistency and normals -----------------------------------------------------------
 
 
+def _pixel_rays(K: np.ndarray, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    """Normalised camera coordinates of the pixel centres: x (1, W) and y (H, 1), float32."""
+    x = (np.arange(w, dtype=np.float64) + 0.5 - K[0, 2]) / K[0, 0]
+    y = (np.arange(h, dtype=np.float64) + 0.5 - K[1, 2]) / K[1, 1]
+    return x.astype(np.float32)[None, :], y.astype(np.float32)[:, None]
+
+
 def consistency_filter(
     i: int, views: list[DenseView], depths: dict[int, np.ndarray], options: MvsOptions
 ) -> np.ndarray:
@@ -417,37 +439,39 @@ def consistency_filter(
     ref = views[i]
     d = depths[i]
     h, w = d.shape
-    cols, rows = np.meshgrid(np.arange(w, dtype=np.float32) + 0.5, np.arange(h, dtype=np.float32) + 0.5)
-    pix = np.stack([cols, rows, np.ones_like(cols)], -1)
-    X_ref = (pix @ np.linalg.inv(ref.K).T.astype(np.float32)) * d[..., None]
-    X_world = (X_ref - ref.t.astype(np.float32)) @ ref.R.astype(np.float32)
+    # Written out per coordinate: full-size (H, W, 3) @ (3, 3) products are several times slower.
+    xr, yr = _pixel_rays(ref.K, h, w)
+    X = (xr * d, yr * d, d)  # reference camera frame
+    cols = np.arange(w, dtype=np.float32)[None, :] + np.float32(0.5)
+    rows = np.arange(h, dtype=np.float32)[:, None] + np.float32(0.5)
     count = np.zeros((h, w), np.int32)
-    for j in ref.sources:
-        s = views[j]
-        ds = depths.get(j)
-        if ds is None:
-            continue
-        Xs = X_world @ s.R.T.astype(np.float32) + s.t.astype(np.float32)
-        xs = Xs @ s.K.T.astype(np.float32)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = xs[..., 0] / xs[..., 2] - 0.5
-            v = xs[..., 1] / xs[..., 2] - 0.5
-        u[~(Xs[..., 2] > 0)] = -1e6
-        # The source depth interpolated at the exact projection, so that the test measures disagreement
-        # in depth, not the rounding to the source's pixel grid (large where the source sees the area
-        # at another scale, as oblique views do). A sample touching an empty pixel does not count.
-        dsrc = cv2.remap(ds, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
-        full = cv2.remap((ds > 0).astype(np.float32), u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                         borderValue=0.0) > 0.999  # fmt: skip
-        ray = np.stack([u + 0.5, v + 0.5, np.ones_like(u)], -1) @ np.linalg.inv(s.K).T.astype(np.float32)
-        Xb = (ray * dsrc[..., None] - s.t.astype(np.float32)) @ s.R.astype(np.float32)
-        Xr = Xb @ ref.R.T.astype(np.float32) + ref.t.astype(np.float32)
-        xr = Xr @ ref.K.T.astype(np.float32)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            err = np.hypot(xr[..., 0] / xr[..., 2] - cols, xr[..., 1] / xr[..., 2] - rows)
-            rel = np.abs(Xr[..., 2] - d) / d
-        good = full & (d > 0) & (err <= options.max_reproj_px) & (rel <= options.max_rel_depth)
-        count += good
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for j in ref.sources:
+            s = views[j]
+            ds = depths.get(j)
+            if ds is None:
+                continue
+            A = s.R @ ref.R.T  # source from reference: Xs = A X + b
+            b = s.t - A @ ref.t
+            Xs = [A[k, 0] * X[0] + A[k, 1] * X[1] + A[k, 2] * X[2] + b[k] for k in range(3)]
+            fx, fy, cx, cy = s.K[0, 0], s.K[1, 1], s.K[0, 2], s.K[1, 2]
+            u = (fx * Xs[0] / Xs[2] + cx - 0.5).astype(np.float32)
+            v = (fy * Xs[1] / Xs[2] + cy - 0.5).astype(np.float32)
+            u[~(Xs[2] > 0)] = -1e6
+            # The source depth interpolated at the exact projection, so that the test measures disagreement
+            # in depth, not the rounding to the source's pixel grid (large where the source sees the area
+            # at another scale, as oblique views do). A sample touching an empty pixel does not count.
+            dsrc = cv2.remap(ds, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+            full = cv2.remap((ds > 0).astype(np.float32), u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                             borderValue=0.0) > 0.999  # fmt: skip
+            # That source point back in the reference frame: X = A^T (Xs - b).
+            Y = ((u + 0.5 - cx) / fx * dsrc - b[0], (v + 0.5 - cy) / fy * dsrc - b[1], dsrc - b[2])
+            Xb = [A[0, k] * Y[0] + A[1, k] * Y[1] + A[2, k] * Y[2] for k in range(3)]
+            K = ref.K
+            err = np.hypot(K[0, 0] * Xb[0] / Xb[2] + K[0, 2] - cols, K[1, 1] * Xb[1] / Xb[2] + K[1, 2] - rows)
+            rel = np.abs(Xb[2] - d) / d
+            good = full & (d > 0) & (err <= options.max_reproj_px) & (rel <= options.max_rel_depth)
+            count += good
     return np.where(count >= options.min_consistent, d, 0.0).astype(np.float32)
 
 
@@ -456,27 +480,27 @@ def normals_from_depth(depth: np.ndarray, K: np.ndarray, radius: int = 2) -> np.
     import cv2
 
     h, w = depth.shape
-    cols, rows = np.meshgrid(np.arange(w, dtype=np.float32) + 0.5, np.arange(h, dtype=np.float32) + 0.5)
-    kinv = np.linalg.inv(K).astype(np.float32)
+    xr, yr = _pixel_rays(K, h, w)
     valid = (depth > 0).astype(np.float32)
     # Smoothed depth ignoring holes, so that the normal is the local plane over a (2r+1)^2 patch.
     ks = (2 * radius + 1, 2 * radius + 1)
     wsum = cv2.boxFilter(valid, cv2.CV_32F, ks, normalize=False)
     dsm = cv2.boxFilter(depth * valid, cv2.CV_32F, ks, normalize=False) / np.maximum(wsum, 1e-6)
-    X = np.stack([cols, rows, np.ones_like(cols)], -1) @ kinv.T * dsm[..., None]
-    du = np.zeros_like(X)
-    dv = np.zeros_like(X)
-    du[:, 1:-1] = X[:, 2:] - X[:, :-2]
-    dv[1:-1] = X[2:] - X[:-2]
-    n = np.cross(du, dv)
-    norm = np.linalg.norm(n, axis=-1, keepdims=True)
-    n = np.where(norm > 0, n / np.maximum(norm, 1e-12), 0.0)
-    flip = (n * X).sum(-1) > 0
+    X = (xr * dsm, yr * dsm, dsm)
+    du = [np.zeros_like(dsm) for _ in range(3)]
+    dv = [np.zeros_like(dsm) for _ in range(3)]
+    for k in range(3):
+        du[k][:, 1:-1] = X[k][:, 2:] - X[k][:, :-2]
+        dv[k][1:-1] = X[k][2:] - X[k][:-2]
+    n = np.stack([du[1] * dv[2] - du[2] * dv[1], du[2] * dv[0] - du[0] * dv[2], du[0] * dv[1] - du[1] * dv[0]], -1)
+    norm = np.sqrt(np.einsum("ijk,ijk->ij", n, n))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        n *= np.where(norm > 0, 1.0 / norm, 0.0).astype(np.float32)[..., None]
+    flip = n[..., 0] * X[0] + n[..., 1] * X[1] + n[..., 2] * X[2] > 0
     n[flip] *= -1.0
-    fallback = (norm[..., 0] == 0) & (depth > 0)
-    n[fallback] = (0.0, 0.0, -1.0)
+    n[(norm == 0) & (depth > 0)] = (0.0, 0.0, -1.0)
     n[depth <= 0] = 0.0
-    return n.astype(np.float32)
+    return n.astype(np.float32, copy=False)
 
 
 # --- Driver ----------------------------------------------------------------------------------------
@@ -490,48 +514,114 @@ def normal_map_path(dense_dir: Path, name: str, kind: str) -> Path:
     return dense_dir / "stereo" / "normal_maps" / f"{name}.{kind}.bin"
 
 
-def run_mvs(dense_dir: str | os.PathLike[str], options: MvsOptions, progress: bool = False) -> dict:
+def _map_shape(path: Path) -> tuple[int, int] | None:
+    """(height, width) of a whole COLMAP array file; None when it is missing, not one, or truncated."""
+    try:
+        with open(path, "rb") as handle:
+            parts = handle.read(64).split(b"&", 3)
+        w, h, c = (int(x) for x in parts[:3])
+        complete = path.stat().st_size == sum(len(x) + 1 for x in parts[:3]) + 4 * w * h * c
+    except (OSError, ValueError):
+        return None
+    return (h, w) if complete else None
+
+
+class _Workspace:
+    """What one process needs to compute any view: the views, the options and a small image cache."""
+
+    def __init__(self, dense_dir: Path, views: list[DenseView], options: MvsOptions) -> None:
+        self.dense_dir, self.views, self.options = dense_dir, views, options
+        self.cache: dict[int, np.ndarray] = {}
+
+    def gray(self, j: int) -> np.ndarray:
+        if j not in self.cache:
+            if len(self.cache) > 2 * self.options.max_sources + 4:
+                self.cache.pop(next(iter(self.cache)))
+            self.cache[j] = read_gray(self.dense_dir / "images" / self.views[j].name)
+        return self.cache[j]
+
+    def photometric(self, i: int) -> int:
+        v = self.views[i]
+        depth, _ = sweep_view(v, [self.views[j] for j in v.sources], self.gray(i),
+                              [self.gray(j) for j in v.sources], self.options)  # fmt: skip
+        write_colmap_array(depth_map_path(self.dense_dir, v.name, "photometric"), depth)
+        return i
+
+    def geometric(self, i: int) -> tuple[str, dict]:
+        v = self.views[i]
+        maps = {j: read_colmap_array(depth_map_path(self.dense_dir, self.views[j].name, "photometric"))
+                for j in [i, *v.sources]}  # fmt: skip
+        depth = consistency_filter(i, self.views, maps, self.options)
+        write_colmap_array(normal_map_path(self.dense_dir, v.name, "geometric"), normals_from_depth(depth, v.K))
+        write_colmap_array(depth_map_path(self.dense_dir, v.name, "geometric"), depth)
+        return v.name, {
+            "sources": [self.views[j].name for j in v.sources],
+            "depth_range": [round(v.depth_min, 3), round(v.depth_max, 3)],
+            "photometric_valid": round(float((maps[i] > 0).mean()), 4),
+            "geometric_valid": round(float((depth > 0).mean()), 4),
+        }
+
+
+_WORKER: _Workspace | None = None
+
+
+def _worker_init(dense_dir: Path, views: list[DenseView], options: MvsOptions) -> None:
+    import cv2
+
+    global _WORKER
+    # One OpenCV thread per process: the processes already fill the cores, and OpenCV's own threads
+    # leave most of a view's time (the numpy NCC arithmetic) on one core.
+    cv2.setNumThreads(1)
+    _WORKER = _Workspace(dense_dir, views, options)
+
+
+def _worker_photometric(i: int) -> int:
+    assert _WORKER is not None
+    return _WORKER.photometric(i)
+
+
+def _worker_geometric(i: int) -> tuple[str, dict]:
+    assert _WORKER is not None
+    return _WORKER.geometric(i)
+
+
+def default_workers() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def run_mvs(dense_dir: str | os.PathLike[str], options: MvsOptions, progress: bool = False,
+            workers: int | None = None) -> dict:  # fmt: skip
     """Depth and normal maps for every view of the workspace; resumes on existing photometric maps.
 
-    Returns per-view statistics (valid pixel fractions, sources).
+    Views are independent, so `workers` processes (default: one per core) take them in turn; the
+    maps are the same for any number of workers. Returns per-view statistics (valid pixel fractions,
+    sources).
     """
+    import multiprocessing
+
     from tqdm import tqdm
 
     dense_dir = Path(dense_dir)
     views = load_views(dense_dir, options)
-    cache: dict[int, np.ndarray] = {}
-
-    def gray(j: int) -> np.ndarray:
-        if j not in cache:
-            if len(cache) > 2 * options.max_sources + 4:
-                cache.pop(next(iter(cache)))
-            cache[j] = read_gray(dense_dir / "images" / views[j].name)
-        return cache[j]
-
-    stats: dict[str, dict] = {}
-    photometric: dict[int, np.ndarray] = {}
-    for i, v in enumerate(tqdm(views, desc="stereo", unit="view", disable=None if progress else True, leave=False)):
-        path = depth_map_path(dense_dir, v.name, "photometric")
-        if path.is_file():
-            try:
-                photometric[i] = read_colmap_array(path)
-                if photometric[i].shape == (v.height, v.width):
-                    continue
-            except InputError:
-                pass
-        depth, _ = sweep_view(v, [views[j] for j in v.sources], gray(i), [gray(j) for j in v.sources], options)
-        write_colmap_array(path, depth)
-        photometric[i] = depth
-    bar = tqdm(views, desc="consistency", unit="view", disable=None if progress else True, leave=False)
-    for i, v in enumerate(bar):
-        depth = consistency_filter(i, views, photometric, options)
-        normals = normals_from_depth(depth, v.K)
-        write_colmap_array(normal_map_path(dense_dir, v.name, "geometric"), normals)
-        write_colmap_array(depth_map_path(dense_dir, v.name, "geometric"), depth)
-        stats[v.name] = {
-            "sources": [views[j].name for j in v.sources],
-            "depth_range": [round(v.depth_min, 3), round(v.depth_max, 3)],
-            "photometric_valid": round(float((photometric[i] > 0).mean()), 4),
-            "geometric_valid": round(float((depth > 0).mean()), 4),
-        }
-    return stats
+    todo = [i for i, v in enumerate(views)
+            if _map_shape(depth_map_path(dense_dir, v.name, "photometric")) != (v.height, v.width)]  # fmt: skip
+    workers = max(1, min(workers or default_workers(), len(views)))
+    hide = None if progress else True
+    if workers == 1:
+        work = _Workspace(dense_dir, views, options)
+        for i in tqdm(todo, desc="stereo", unit="view", disable=hide, leave=False):
+            work.photometric(i)
+        pairs = [work.geometric(i) for i in tqdm(range(len(views)), desc="consistency", unit="view",
+                                                  disable=hide, leave=False)]  # fmt: skip
+        return dict(pairs)
+    # Spawned, not forked: the parent may hold OpenCV's or COLMAP's threads, which a fork would copy
+    # in whatever state they are. Chunks of neighbouring views keep each worker's image cache useful.
+    context = multiprocessing.get_context("spawn")
+    with context.Pool(workers, initializer=_worker_init, initargs=(dense_dir, views, options)) as pool:
+        done = pool.imap_unordered(_worker_photometric, todo, chunksize=4)
+        for _ in tqdm(done, total=len(todo), desc="stereo", unit="view", disable=hide, leave=False):
+            pass
+        done = pool.imap_unordered(_worker_geometric, range(len(views)), chunksize=4)
+        pairs = list(tqdm(done, total=len(views), desc="consistency", unit="view", disable=hide, leave=False))
+    by_name = dict(pairs)
+    return {v.name: by_name[v.name] for v in views}

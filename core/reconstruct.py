@@ -89,6 +89,7 @@ class ReconstructOptions:
     fusion_max_depth_error: float = 0.01
     fusion_max_normal_error: float = 30.0
     seed: int = 0
+    workers: int = 0  # stereo processes; 0: one per core. The maps do not depend on it.
     mvs: MvsOptions = field(default_factory=MvsOptions)
 
     def validate(self) -> None:
@@ -102,6 +103,8 @@ class ReconstructOptions:
             raise InputError(f"max image size must be at least 200 px, got {self.max_image_size}")
         if self.dense_size is not None and self.dense_size < 100:
             raise InputError(f"dense size must be at least 100 px, got {self.dense_size}")
+        if self.workers < 0:
+            raise InputError(f"workers must be 0 (one per core) or more, got {self.workers}")
         if self.scale_from is not None:
             check_scale_from(self.scale_from)
 
@@ -631,7 +634,7 @@ def _stereo(dense: Path, mode: str, options: ReconstructOptions, key: str, progr
     else:
         from .mvs import run_mvs
 
-        per_view = run_mvs(dense, options.mvs, progress=progress)
+        per_view = run_mvs(dense, options.mvs, progress=progress, workers=options.workers or None)
         stats = {
             "method": "plane sweep (CPU)",
             "views": per_view,

@@ -302,3 +302,44 @@ def test_consistency_and_normals(scene):
     expect = np.array([-SLOPE, 0.0, -1.0]) / np.hypot(SLOPE, 1)
     angle = np.degrees(np.arccos(np.clip(n @ expect, -1, 1)))
     assert np.median(angle) < 3, np.median(angle)
+
+
+def _workspace(root, views, images):
+    import cv2
+
+    (root / "images").mkdir(parents=True)
+    for sub in ("depth_maps", "normal_maps"):
+        (root / "stereo" / sub).mkdir(parents=True)
+    for v, img in zip(views, images, strict=True):
+        cv2.imwrite(str(root / "images" / v.name), np.round(img * 255).astype(np.uint8))
+    return root
+
+
+def _maps(root):
+    return {str(f.relative_to(root)): f.read_bytes() for f in sorted((root / "stereo").rglob("*.bin"))}
+
+
+def test_stereo_processes_give_the_same_maps_and_resume(scene, tmp_path, monkeypatch):
+    import debris_twin.mvs as mvs
+
+    views, images, _ = scene
+    # The workspace's views come from its sparse model in the parent process; the workers get them
+    # from it, so replacing the loader is enough to run the real driver on the rendered scene.
+    monkeypatch.setattr(mvs, "load_views", lambda *_: views)
+    one = _workspace(tmp_path / "one", views, images)
+    two = _workspace(tmp_path / "two", views, images)
+    stats_one = mvs.run_mvs(one, MvsOptions(), workers=1)
+    stats_two = mvs.run_mvs(two, MvsOptions(), workers=2)
+    assert stats_one == stats_two and list(stats_two) == [v.name for v in views]
+    assert min(s["geometric_valid"] for s in stats_two.values()) > 0.5
+    maps = _maps(one)
+    assert len(maps) == 3 * len(views) and maps == _maps(two)
+    # Resume: a truncated photometric map is computed again, a whole one is kept as it is.
+    broken = mvs.depth_map_path(two, views[0].name, "photometric")
+    broken.write_bytes(broken.read_bytes()[:100])
+    kept = mvs.depth_map_path(two, views[1].name, "photometric")
+    kept.write_bytes(kept.read_bytes()[:-4] + np.float32(7.0).tobytes())  # whole, but not what stereo writes
+    mvs.run_mvs(two, MvsOptions(), workers=2)
+    again = _maps(two)
+    assert again[str(broken.relative_to(two))] == maps[str(broken.relative_to(two))]
+    assert again[str(kept.relative_to(two))][-4:] == np.float32(7.0).tobytes()
