@@ -9,7 +9,7 @@ import numpy as np
 
 from .debris_table import MEASURE_COLUMNS, read_table, write_table
 from .errors import InputError
-from .heatmap import render_heatmap, shared_range
+from .heatmap import render_heatmap, shared_range, site_backdrop
 from .plyio import read_ply, write_ply
 from .risk import (
     DEFAULT_FLIGHT_DISTANCE_M,
@@ -96,10 +96,11 @@ def run(args: argparse.Namespace) -> int:
             rgb = np.column_stack([cloud.points[c] for c in ("red", "green", "blue")])
         value_range = shared_range(list(per_point.values()))
         labels = [(r["x"], r["y"], str(r["id"])) for r in rows]
+        backdrop = site_backdrop(xyz, rgb)
         for case in cases:
             name = f"heatmap_{case.key[3:]}.png" if case.key != "ke" else "heatmap_ke.png"
             render_heatmap(outdir / name, xyz, rgb, per_point[case.key], value_range,
-                           f"{case.label}, {args.model} model", labels)  # fmt: skip
+                           f"{case.label}, {args.model} model", labels, backdrop)  # fmt: skip
     write_ply(outdir / "risk.ply", risk_cloud)
     write_table(outdir / "debris.csv", columns, out_rows)
 

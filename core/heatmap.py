@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import os
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -37,32 +38,30 @@ def raster_max(
     ix = np.clip(((xy[:, 0] - xmin) / cell).astype(np.int64), 0, nx - 1)
     iy = np.clip(((ymax - xy[:, 1]) / cell).astype(np.int64), 0, ny - 1)
     cells = iy * nx + ix
+    out = np.full(ny * nx, np.nan)
+    # Only finite values can win a cell; energy maps are zero (-inf) almost everywhere, so this sorts
+    # the few debris points instead of the whole site.
+    keep = np.flatnonzero(np.isfinite(values))
+    if len(keep) < len(values):
+        cells, values = cells[keep], values[keep]
     order = np.lexsort((values, cells))  # np.maximum.at is slow; the last of each sorted run is the max
     sorted_cells = cells[order]
     last = np.r_[sorted_cells[1:] != sorted_cells[:-1], True]
-    out = np.full(ny * nx, np.nan)
     out[sorted_cells[last]] = values[order][last]
-    out[np.isneginf(out)] = np.nan
     return out.reshape(ny, nx)
 
 
-def render_heatmap(
-    path: str | os.PathLike[str],
-    xyz: np.ndarray,
-    rgb: np.ndarray | None,
-    ke: np.ndarray,
-    value_range: tuple[float, float],
-    title: str,
-    labels: list[tuple[float, float, str]] = (),  # type: ignore[assignment]
-) -> None:
-    """Write a PNG: the site in grey, each location's KE on a log colour scale, legend, scale bar."""
-    import matplotlib
+@dataclass(frozen=True)
+class Backdrop:
+    """The site in grey, rastered once and shared by every category's map."""
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.colors import LogNorm
-    from mpl_toolkits.axes_grid1.anchored_artists import AnchoredSizeBar
+    grey: np.ndarray  # (rows, cols), NaN where no point
+    extent: tuple[float, float, float, float]
+    cell: float
+    span: float
 
+
+def site_backdrop(xyz: np.ndarray, rgb: np.ndarray | None) -> Backdrop:
     xy = xyz[:, :2]
     xmin, ymin = xy.min(axis=0)
     xmax, ymax = xy.max(axis=0)
@@ -76,11 +75,36 @@ def render_heatmap(
     else:
         z = xyz[:, 2]
         grey = 255 * (z - z.min()) / max(np.ptp(z), 1e-6)
-    backdrop = raster_max(xy, grey, extent, cell)
-    energy = raster_max(xy, np.where(ke > 0, ke, -np.inf), extent, cell)
+    return Backdrop(raster_max(xy, grey, extent, cell), extent, float(cell), float(span))
+
+
+def render_heatmap(
+    path: str | os.PathLike[str],
+    xyz: np.ndarray,
+    rgb: np.ndarray | None,
+    ke: np.ndarray,
+    value_range: tuple[float, float],
+    title: str,
+    labels: list[tuple[float, float, str]] = (),  # type: ignore[assignment]
+    backdrop: Backdrop | None = None,
+) -> None:
+    """Write a PNG: the site in grey, each location's KE on a log colour scale, legend, scale bar.
+
+    `backdrop` (from `site_backdrop` on the same points) saves rastering the site again per map.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import LogNorm
+    from mpl_toolkits.axes_grid1.anchored_artists import AnchoredSizeBar
+
+    site = backdrop or site_backdrop(xyz, rgb)
+    extent, span = site.extent, site.span
+    energy = raster_max(xyz[:, :2], np.where(ke > 0, ke, -np.inf), extent, site.cell)
 
     fig, ax = plt.subplots(figsize=(9, 7.5), dpi=120)
-    ax.imshow(backdrop, cmap="gray", vmin=0, vmax=255, extent=extent, alpha=0.55, interpolation="nearest")
+    ax.imshow(site.grey, cmap="gray", vmin=0, vmax=255, extent=extent, alpha=0.55, interpolation="nearest")
     image = ax.imshow(
         np.ma.masked_invalid(energy), cmap="inferno", norm=LogNorm(*value_range), extent=extent,
         interpolation="nearest",
