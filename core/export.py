@@ -101,7 +101,10 @@ def ground_flags(xyz: np.ndarray, cls: np.ndarray, cell: float = 0.25, window_m:
     iy = np.floor((q[:, 1] - q[:, 1].min()) / cell).astype(np.int64)
     shape = (iy.max() + 1, ix.max() + 1)
     flat = iy * shape[1] + ix
-    order = np.lexsort((q[:, 2], flat))
+    # One sort on cell + height scaled into [0, 1): the order of a (cell, height) lexsort, several
+    # times faster on a cloud of millions of points (ties are equal heights, so the values agree).
+    z = q[:, 2]
+    order = np.argsort(flat + (z - z.min()) / (np.ptp(z) * (1 + 1e-9) + 1e-12))
     starts = np.flatnonzero(np.r_[True, flat[order][1:] != flat[order][:-1]])
     counts = np.diff(np.r_[starts, len(order)])
     low = np.full(shape, np.inf)
@@ -166,7 +169,8 @@ def write_geojson(path: str | os.PathLike[str], rows: list[dict], cloud: PointCl
     if not cloud.has("instance"):
         raise InputError(f"{where}: no 'instance' property (run `debris-twin measure` first)")
     instance = np.asarray(cloud.points["instance"])
-    xy = cloud.xyz[:, :2]
+    on_object = np.flatnonzero(instance > 0)  # a few per cent of a site's points
+    instance, xy = instance[on_object], cloud.xyz[on_object, :2]
     features = []
     for row in rows:
         pts = xy[instance == row["id"]]

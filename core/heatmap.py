@@ -31,23 +31,19 @@ def shared_range(values: list[np.ndarray]) -> tuple[float, float]:
 def raster_max(
     xy: np.ndarray, values: np.ndarray, extent: tuple[float, float, float, float], cell: float
 ) -> np.ndarray:
-    """Max of values per cell (NaN where no point), rows north-up."""
+    """Max of values per cell (NaN where no point or no finite value), rows north-up."""
     xmin, xmax, ymin, ymax = extent
     nx = max(1, int(math.ceil((xmax - xmin) / cell)))
     ny = max(1, int(math.ceil((ymax - ymin) / cell)))
+    # Energy maps are -inf almost everywhere: only the debris points need a cell.
+    keep = np.isfinite(values)
+    if not keep.all():
+        xy, values = xy[keep], values[keep]
     ix = np.clip(((xy[:, 0] - xmin) / cell).astype(np.int64), 0, nx - 1)
     iy = np.clip(((ymax - xy[:, 1]) / cell).astype(np.int64), 0, ny - 1)
-    cells = iy * nx + ix
-    out = np.full(ny * nx, np.nan)
-    # Only finite values can win a cell; energy maps are zero (-inf) almost everywhere, so this sorts
-    # the few debris points instead of the whole site.
-    keep = np.flatnonzero(np.isfinite(values))
-    if len(keep) < len(values):
-        cells, values = cells[keep], values[keep]
-    order = np.lexsort((values, cells))  # np.maximum.at is slow; the last of each sorted run is the max
-    sorted_cells = cells[order]
-    last = np.r_[sorted_cells[1:] != sorted_cells[:-1], True]
-    out[sorted_cells[last]] = values[order][last]
+    out = np.full(ny * nx, -np.inf)
+    np.maximum.at(out, iy * nx + ix, values)  # numpy >= 1.25 runs this at sort-free speed
+    out[np.isneginf(out)] = np.nan
     return out.reshape(ny, nx)
 
 
