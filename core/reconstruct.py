@@ -70,7 +70,7 @@ MIN_IMAGES = 3
 @dataclass(frozen=True)
 class ReconstructOptions:
     max_image_size: int = 1600  # SfM: SIFT runs on images no larger than this (longest side, px)
-    max_features: int = 4096
+    max_features: int = 2048  # SIFT keypoints before orientations (about 1.6x that are kept); see README
     camera_model: str = "RADIAL"
     refine_focal: bool | None = None  # None: only when EXIF gives no focal length (see focal_prior)
     matcher: str = "auto"
