@@ -44,8 +44,11 @@ from __future__ import annotations
 import os
 import sys
 import time
+from collections import deque
 from collections.abc import Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from itertools import islice
 from pathlib import Path, PurePosixPath
 
 import numpy as np
@@ -329,6 +332,10 @@ class _TiledCloud:
         return idx, col, row, z[inside]
 
 
+def _cores() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
 def _zbuffer(col: np.ndarray, row: np.ndarray, z: np.ndarray, view: View, patch: int) -> np.ndarray:
     """Nearest depth per patch, (ceil(H / patch), ceil(W / patch)) float32, inf where no point falls."""
     gw = -(-view.camera.width // patch)
@@ -366,11 +373,14 @@ def project_labels(
     depth_tol: float = DEFAULT_DEPTH_TOL,
     save_depth: str | os.PathLike[str] | None = None,
     progress: bool = False,
+    workers: int | None = None,
 ) -> Projection:
     """Fuse per-view labels (and probabilities) onto the (N, 3) points, each view counted where visible.
 
     `labels`, `probs` and `depthmaps` are directories with files keyed by image stem, or mappings
     stem -> array. See the module docstring for the visibility test, the fusion and the defaults.
+    Views are read and projected in `workers` threads (default: one per core); the result does not
+    depend on their number.
     """
     from tqdm import tqdm
 
@@ -414,19 +424,20 @@ def project_labels(
     seen = np.zeros(n, dtype=np.int32)
 
     cloud = _TiledCloud(xyz)  # evidence and counts below are in its sorted order
-    spacing = None
+    needs_grid = occlusion == "zbuffer" or (occlusion == "none" and save_dir is not None)
+    spacing = point_spacing(xyz) if needs_grid and patch is None else None
     result = Projection(np.zeros(n, np.uint8), np.zeros(n, np.float32), np.zeros(n, np.uint16))
     no_probs: list[str] = []
     t_proj = t_depth = t_read = t_fuse = 0.0
 
-    for view in tqdm(views, desc="project", unit="view", disable=None if progress else True, file=sys.stderr):
+    def gather(view: View) -> tuple[View, tuple | None]:
+        """Read and project one view; touches nothing shared, so views can run in threads."""
         t0 = time.perf_counter()
         lab_hit = label_src.find(view) if label_src else None
         prob_hit = prob_src.find(view) if prob_src else None
         depth_hit = depth_src.find(view) if occlusion == "depthmaps" else None
         if (lab_hit is None and prob_hit is None) or (occlusion == "depthmaps" and depth_hit is None):
-            result.skipped.append(view.name)
-            continue
+            return view, None
         label_img = prob_img = prob_ids = None
         if prob_hit is not None:
             prob_img, prob_ids = (
@@ -434,8 +445,6 @@ def project_labels(
             )
             prob_img, columns = _check_probs(prob_img, prob_ids, view, prob_hit[1], table, column_of)
         else:
-            if log_mode:
-                no_probs.append(view.name)
             label_img = lab_hit[0] if isinstance(lab_hit[0], np.ndarray) else _read_label_image(lab_hit[0])
             _check_labels(label_img, view, lab_hit[1], table, valid_id)
         depth_map = None
@@ -452,23 +461,19 @@ def project_labels(
                 )
             depth_map = depth_map.astype(np.float32, copy=False)
         t1 = time.perf_counter()
-        t_read += t1 - t0
 
         idx, col, row, z = cloud.project(view)
-        t_proj += time.perf_counter() - t1
+        t_p = time.perf_counter() - t1
         cam = view.camera
         grid = None
         view_patch = 1
-        if occlusion == "zbuffer" or (occlusion == "none" and save_dir is not None):
+        if needs_grid:
             if patch is None:
-                if spacing is None:
-                    spacing = point_spacing(xyz)
                 step = max(1, len(z) // 20000)
                 depth_typ = float(np.median(z[::step])) if len(z) else 0.0
                 view_patch = default_patch(cam.focal, spacing, depth_typ)
             else:
                 view_patch = patch
-            result.patch_px[view.name] = view_patch
             grid = _zbuffer(col, row, z, view, view_patch)
         if occlusion == "zbuffer":
             tol = depth_tol + SLOPE_FACTOR * view_patch / cam.focal
@@ -488,22 +493,55 @@ def project_labels(
         if save_dir is not None:
             _save_depth(save_dir, view, depth_map if grid is None else _full_res(grid, view_patch, view))
         t2 = time.perf_counter()
-        t_depth += t2 - t1  # projection included; subtracted below
-
         if prob_img is not None:
             p = prob_img[:, row, col].astype(np.float32).T  # (n_visible, C_file)
             # Classes without a channel in the file get the floor: the segmenter said they are not there.
-            logp = np.full((len(idx), n_classes), np.log(PROB_FLOOR), dtype=np.float32)
-            logp[:, columns] = np.log(np.maximum(p, PROB_FLOOR))
-            evidence[idx] += logp
+            contribution = np.full((len(idx), n_classes), np.log(PROB_FLOOR), dtype=np.float32)
+            contribution[:, columns] = np.log(np.maximum(p, PROB_FLOOR))
         elif log_mode:
-            evidence[idx] += hard[column_of[label_img[row, col]]]
+            contribution = hard[column_of[label_img[row, col]]]
         else:
-            # Each point appears once per view, so plain fancy-index += does not lose repeats.
-            evidence[idx, column_of[label_img[row, col]]] += 1.0
-        seen[idx] += 1
-        result.views_used.append(view.name)
-        t_fuse += time.perf_counter() - t2
+            contribution = column_of[label_img[row, col]]
+        times = (t1 - t0, t_p, t2 - t1 - t_p, time.perf_counter() - t2)
+        return view, (idx, contribution, prob_img is None, view_patch if needs_grid else None, times)
+
+    workers = max(1, min(workers or _cores(), len(views)))
+    bar = tqdm(total=len(views), desc="project", unit="view", disable=None if progress else True, file=sys.stderr)
+    with ThreadPoolExecutor(workers) as pool:
+        # numpy and OpenCV release the GIL in the heavy steps of `gather`; a few views ahead keep the
+        # cores busy while this thread adds the finished ones up in view order, so the sums (and the
+        # labels) do not depend on the number of threads.
+        pending: deque = deque()
+        queue = iter(views)
+        for view in islice(queue, 2 * workers):
+            pending.append(pool.submit(gather, view))
+        while pending:
+            view, got = pending.popleft().result()
+            following = next(queue, None)
+            if following is not None:
+                pending.append(pool.submit(gather, following))
+            bar.update()
+            if got is None:
+                result.skipped.append(view.name)
+                continue
+            idx, contribution, hard_labels, view_patch, times = got
+            t2 = time.perf_counter()
+            if view_patch is not None:
+                result.patch_px[view.name] = view_patch
+            if hard_labels and log_mode:
+                no_probs.append(view.name)
+            if contribution.ndim == 2:
+                evidence[idx] += contribution
+            else:
+                # Each point appears once per view, so plain fancy-index += does not lose repeats.
+                evidence[idx, contribution] += 1.0
+            seen[idx] += 1
+            result.views_used.append(view.name)
+            t_read += times[0]
+            t_proj += times[1]
+            t_depth += times[1] + times[2]
+            t_fuse += times[3] + time.perf_counter() - t2
+    bar.close()
 
     if not result.views_used:
         raise InputError(

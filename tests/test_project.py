@@ -354,6 +354,20 @@ def test_probabilities_reproduce_the_labels_on_the_site(site):
     assert np.median(fused.confidence) > 0.99  # many views agree
 
 
+def test_threads_give_the_same_result_as_one(site, zbuffer):
+    rng = np.random.default_rng(4)
+    probs = {stem: rng.dirichlet(np.ones(6), image.shape).transpose(2, 0, 1).astype(np.float16)
+             for stem, image in site.labels.items()}  # fmt: skip
+    for kwargs, reference in (({}, zbuffer), ({"probs": probs}, None)):
+        one = project_labels(site.xyz, site.views, site.labels, workers=1, **kwargs)
+        three = project_labels(site.xyz, site.views, site.labels, workers=3, **kwargs)
+        for got in (one, three) if reference is not None else (three,):
+            ref = reference or one
+            assert np.array_equal(got.labels, ref.labels) and np.array_equal(got.n_views, ref.n_views)
+            assert np.array_equal(got.confidence, ref.confidence)
+            assert got.views_used == ref.views_used and got.patch_px == ref.patch_px
+
+
 # --- the command and bad input ---------------------------------------------------------------------
 
 
