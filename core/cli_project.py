@@ -90,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
         f"project: {len(cloud)} points, {len(projection.views_used)} of {len(views)} views, "
         f"{100.0 * seen / max(len(cloud), 1):.1f}% of points seen; occlusion {occlusion}; "
         f"label reading {t['read_s']:.1f} s, projection {t['project_s']:.1f} s, depth maps and visibility "
-        f"{t['depth_s']:.1f} s, fusion {t['fusion_s']:.1f} s, "
+        f"{t['depth_s']:.1f} s, fusion {t['fusion_s']:.1f} s (summed over the threads), "
         f"total {time.perf_counter() - started:.1f} s; wrote {output}"
     )
     return 0

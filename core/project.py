@@ -508,9 +508,9 @@ def project_labels(
     workers = max(1, min(workers or _cores(), len(views)))
     bar = tqdm(total=len(views), desc="project", unit="view", disable=None if progress else True, file=sys.stderr)
     with ThreadPoolExecutor(workers) as pool:
-        # numpy and OpenCV release the GIL in the heavy steps of `gather`; a few views ahead keep the
-        # cores busy while this thread adds the finished ones up in view order, so the sums (and the
-        # labels) do not depend on the number of threads.
+        # numpy releases the GIL in the heavy steps of `gather` (on the case study 205 s of work took
+        # 106 s on 2 cores). A few views ahead keep the cores busy while this thread adds the finished
+        # ones up in view order, so the sums (and the labels) do not depend on the number of threads.
         pending: deque = deque()
         queue = iter(views)
         for view in islice(queue, 2 * workers):

@@ -343,3 +343,9 @@ def test_stereo_processes_give_the_same_maps_and_resume(scene, tmp_path, monkeyp
     again = _maps(two)
     assert again[str(broken.relative_to(two))] == maps[str(broken.relative_to(two))]
     assert again[str(kept.relative_to(two))][-4:] == np.float32(7.0).tobytes()
+
+
+def test_negative_worker_count_is_refused():
+    with pytest.raises(InputError, match="workers must be 0"):
+        ReconstructOptions(workers=-1).validate()
+    ReconstructOptions(workers=0).validate()
