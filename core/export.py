@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import math
 import os
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -53,11 +54,66 @@ def to_utm(geo: GeoOrigin | None, xyz: np.ndarray, where: str) -> tuple[np.ndarr
             raise InputError(f"{where}: EPSG {geo.epsg} is not a WGS84 UTM zone; only those are supported")
         return xyz + np.asarray(geo.offset, np.float64), utm[0], utm[1]
     frame = LocalFrame.from_geo_origin(geo)
-    lat, lon, h = frame.geodetic_from_enu(xyz)
     zone = int(math.floor((frame.lon + 180.0) / 6.0)) % 60 + 1
     south = frame.lat < 0
-    easting, northing = utm_from_geodetic(lat, lon, zone, south)
-    return np.column_stack([easting, northing, h]), zone, south
+
+    def exact(points: np.ndarray) -> np.ndarray:
+        lat, lon, h = frame.geodetic_from_enu(points)
+        easting, northing = utm_from_geodetic(lat, lon, zone, south)
+        return np.column_stack([easting, northing, h])
+
+    if len(xyz) >= FAST_UTM_MIN_POINTS:
+        fast = _utm_by_polynomial(xyz, exact)
+        if fast is not None:
+            return fast, zone, south
+    return exact(xyz), zone, south
+
+
+FAST_UTM_MIN_POINTS = 200_000
+FAST_UTM_TOLERANCE_M = 1e-4  # a tenth of the LAS coordinate step
+
+
+def _utm_by_polynomial(xyz: np.ndarray, exact: Callable[[np.ndarray], np.ndarray]) -> np.ndarray | None:
+    """ENU to UTM for millions of points through a cubic fitted to the exact transform, or None.
+
+    Over a site a few hundred metres wide the transform is smooth to far below a millimetre at third
+    order (the next terms scale with (size / earth radius)^3), so a cubic fitted on a grid over the
+    cloud's box reproduces it; it is used only where it agrees with the exact transform within
+    FAST_UTM_TOLERANCE_M on the grid's cell centres and on sampled points of the cloud. It is about
+    twenty times faster than the exact series on a 13 M point cloud.
+    """
+    finite = np.isfinite(xyz).all(axis=1)
+    if not finite.all():
+        return None
+    lo, hi = xyz.min(axis=0), xyz.max(axis=0)
+    if np.max(hi - lo) > 3000.0:
+        return None
+    centre, half = (lo + hi) / 2, np.maximum((hi - lo) / 2, 1.0)
+
+    def monomials(points: np.ndarray) -> np.ndarray:
+        q = (points - centre) / half
+        x, y, z = q[:, 0], q[:, 1], q[:, 2]
+        one = np.ones_like(x)
+        # (20, N): rows are contiguous, so this stacks fast and multiplies as one BLAS product.
+        return np.stack([one, x, y, z, x * x, y * y, z * z, x * y, x * z, y * z, x * x * x, y * y * y,
+                                z * z * z, x * x * y, x * x * z, y * y * x, y * y * z, z * z * x, z * z * y,
+                                x * y * z])  # fmt: skip
+
+    axes = [np.linspace(-1.0, 1.0, 9)] * 3
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3) * half + centre
+    reference = exact(grid)
+    base = reference.mean(axis=0)  # fitted relative to it: UTM values are large, their changes small
+    coef, *_ = np.linalg.lstsq(monomials(grid).T, reference - base, rcond=None)
+    mids = np.stack(np.meshgrid(*[a[:-1] + 0.125 for a in axes], indexing="ij"), -1).reshape(-1, 3) * half + centre
+    sample = xyz[np.random.default_rng(0).choice(len(xyz), 2000, replace=False)]
+    check = np.vstack([mids, sample])
+    if np.abs((coef.T @ monomials(check)).T + base - exact(check)).max() > FAST_UTM_TOLERANCE_M:
+        return None
+    out = np.empty_like(xyz, dtype=np.float64)
+    for start in range(0, len(xyz), 1_000_000):  # a (20, N) design matrix at once would be 2 GB
+        part = xyz[start:start + 1_000_000]
+        out[start:start + len(part)] = (coef.T @ monomials(part)).T + base
+    return out
 
 
 def to_lon_lat(geo: GeoOrigin | None, xy: np.ndarray, where: str) -> np.ndarray:

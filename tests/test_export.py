@@ -8,7 +8,7 @@ import pytest
 
 from debris_twin.cli import main
 from debris_twin.debris_table import read_table
-from debris_twin.export import to_lon_lat, write_geojson, write_las
+from debris_twin.export import FAST_UTM_MIN_POINTS, to_lon_lat, to_utm, write_geojson, write_las
 from debris_twin.georef import LocalFrame, utm_from_geodetic
 from debris_twin.plyio import GeoOrigin, PointCloud, read_ply, write_ply
 from debris_twin.synthetic import GroundPlane, SiteObject, SyntheticSite, sample_site
@@ -92,3 +92,22 @@ def test_export_needs_a_georeference(tmp_path, risk_dir):
 
     with pytest.raises(InputError, match="no geographic origin"):
         write_las(tmp_path / "x.las", PointCloud(cloud.points, None), CLASSES, "risk.ply")
+
+
+@pytest.mark.parametrize("size_m, fast", [(400.0, True), (20000.0, False)])
+def test_utm_of_a_large_cloud_equals_the_exact_transform(size_m, fast, monkeypatch):
+    import debris_twin.export as export
+
+    rng = np.random.default_rng(5)
+    n = FAST_UTM_MIN_POINTS + 1000
+    xyz = np.column_stack([rng.uniform(-size_m / 2, size_m / 2, (n, 2)), rng.uniform(-5, 40, n)])
+    geo = GeoOrigin(lat=-33.9, lon=151.2, alt=20.0)  # southern hemisphere, zone 56
+    calls = []
+    real = export._utm_by_polynomial
+    monkeypatch.setattr(export, "_utm_by_polynomial", lambda *a: calls.append(r := real(*a)) or r)
+    utm, zone, south = to_utm(geo, xyz, "cloud")
+    assert (zone, south) == (56, True) and (calls[0] is not None) == fast
+    frame = LocalFrame.from_geo_origin(geo)
+    lat, lon, h = frame.geodetic_from_enu(xyz)
+    easting, northing = utm_from_geodetic(lat, lon, zone, south)
+    assert np.abs(utm - np.column_stack([easting, northing, h])).max() < 1e-6
