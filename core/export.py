@@ -79,8 +79,8 @@ def _utm_by_polynomial(xyz: np.ndarray, exact: Callable[[np.ndarray], np.ndarray
     Over a site a few hundred metres wide the transform is smooth to far below a millimetre at third
     order (the next terms scale with (size / earth radius)^3), so a cubic fitted on a grid over the
     cloud's box reproduces it; it is used only where it agrees with the exact transform within
-    FAST_UTM_TOLERANCE_M on the grid's cell centres and on sampled points of the cloud. It is about
-    twenty times faster than the exact series on a 13 M point cloud.
+    FAST_UTM_TOLERANCE_M on the grid's cell centres and on sampled points of the cloud. On a 13 M
+    point cloud it took 4.9 s against 12.4 s for the exact series.
     """
     finite = np.isfinite(xyz).all(axis=1)
     if not finite.all():

@@ -91,17 +91,22 @@ def write_colmap_array(path: str | os.PathLike[str], array: np.ndarray) -> None:
         handle.write(np.ascontiguousarray(a.transpose(2, 0, 1)).tobytes())
 
 
-def read_colmap_array(path: str | os.PathLike[str]) -> np.ndarray:
-    """(H, W) or (H, W, C) float32 from COLMAP's Mat<float> file."""
+def colmap_array_header(path: str | os.PathLike[str]) -> tuple[int, int, int, int]:
+    """(width, height, channels, data offset) of a COLMAP Mat<float> file."""
     path = Path(path)
     with open(path, "rb") as handle:
-        head = handle.read(64)
-    parts = head.split(b"&", 3)
+        parts = handle.read(64).split(b"&", 3)
     try:
         w, h, c = (int(p) for p in parts[:3])
     except ValueError:
         raise InputError(f"{path}: not a COLMAP array file (header should be 'width&height&channels&')") from None
-    offset = sum(len(p) + 1 for p in parts[:3])
+    return w, h, c, sum(len(p) + 1 for p in parts[:3])
+
+
+def read_colmap_array(path: str | os.PathLike[str]) -> np.ndarray:
+    """(H, W) or (H, W, C) float32 from COLMAP's Mat<float> file."""
+    path = Path(path)
+    w, h, c, offset = colmap_array_header(path)
     if path.stat().st_size != offset + 4 * w * h * c:
         raise InputError(f"{path}: size does not match its {w}x{h}x{c} header (truncated?)")
     data = np.fromfile(path, dtype="<f4", offset=offset).reshape(c, h, w).transpose(1, 2, 0)
@@ -444,6 +449,8 @@ def consistency_filter(
     X = (xr * d, yr * d, d)  # reference camera frame
     cols = np.arange(w, dtype=np.float32)[None, :] + np.float32(0.5)
     rows = np.arange(h, dtype=np.float32)[:, None] + np.float32(0.5)
+    fx_r, fy_r, cx_r, cy_r = ref.K[0, 0], ref.K[1, 1], ref.K[0, 2], ref.K[1, 2]
+    has_depth = d > 0
     count = np.zeros((h, w), np.int32)
     with np.errstate(divide="ignore", invalid="ignore"):
         for j in ref.sources:
@@ -467,10 +474,9 @@ def consistency_filter(
             # That source point back in the reference frame: X = A^T (Xs - b).
             Y = ((u + 0.5 - cx) / fx * dsrc - b[0], (v + 0.5 - cy) / fy * dsrc - b[1], dsrc - b[2])
             Xb = [A[0, k] * Y[0] + A[1, k] * Y[1] + A[2, k] * Y[2] for k in range(3)]
-            K = ref.K
-            err = np.hypot(K[0, 0] * Xb[0] / Xb[2] + K[0, 2] - cols, K[1, 1] * Xb[1] / Xb[2] + K[1, 2] - rows)
+            err = np.hypot(fx_r * Xb[0] / Xb[2] + cx_r - cols, fy_r * Xb[1] / Xb[2] + cy_r - rows)
             rel = np.abs(Xb[2] - d) / d
-            good = full & (d > 0) & (err <= options.max_reproj_px) & (rel <= options.max_rel_depth)
+            good = full & has_depth & (err <= options.max_reproj_px) & (rel <= options.max_rel_depth)
             count += good
     return np.where(count >= options.min_consistent, d, 0.0).astype(np.float32)
 
@@ -517,11 +523,9 @@ def normal_map_path(dense_dir: Path, name: str, kind: str) -> Path:
 def _map_shape(path: Path) -> tuple[int, int] | None:
     """(height, width) of a whole COLMAP array file; None when it is missing, not one, or truncated."""
     try:
-        with open(path, "rb") as handle:
-            parts = handle.read(64).split(b"&", 3)
-        w, h, c = (int(x) for x in parts[:3])
-        complete = path.stat().st_size == sum(len(x) + 1 for x in parts[:3]) + 4 * w * h * c
-    except (OSError, ValueError):
+        w, h, c, offset = colmap_array_header(path)
+        complete = path.stat().st_size == offset + 4 * w * h * c
+    except (OSError, InputError):
         return None
     return (h, w) if complete else None
 

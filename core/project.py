@@ -56,6 +56,7 @@ import numpy as np
 from .atomic import atomic_write
 from .cameras import Camera, View
 from .errors import InputError
+from .mvs import colmap_array_header, default_workers
 from .plyio import PointCloud
 from .tables import ClassTable, load_classes
 
@@ -197,16 +198,7 @@ def read_depth_map(path: str | os.PathLike[str]) -> np.ndarray:
                 f"{path}: depth map must be a 2-D numeric array, got {depth.dtype} {depth.shape}"
             )
         return depth.astype(np.float32, copy=False)
-    with open(path, "rb") as handle:
-        head = handle.read(64)
-    parts = head.split(b"&", 3)
-    try:
-        width, height, channels = (int(p) for p in parts[:3])
-        offset = sum(len(p) + 1 for p in parts[:3])
-    except ValueError:
-        raise InputError(
-            f"{path}: not a COLMAP depth map (header should be 'width&height&channels&')"
-        ) from None
+    width, height, channels, offset = colmap_array_header(path)
     if channels != 1 or width <= 0 or height <= 0:
         raise InputError(
             f"{path}: COLMAP depth map must have 1 channel, header says {width}x{height}x{channels}"
@@ -330,10 +322,6 @@ class _TiledCloud:
         if sel is not None:
             idx = sel[idx]
         return idx, col, row, z[inside]
-
-
-def _cores() -> int:
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
 def _zbuffer(col: np.ndarray, row: np.ndarray, z: np.ndarray, view: View, patch: int) -> np.ndarray:
@@ -505,7 +493,7 @@ def project_labels(
         times = (t1 - t0, t_p, t2 - t1 - t_p, time.perf_counter() - t2)
         return view, (idx, contribution, prob_img is None, view_patch if needs_grid else None, times)
 
-    workers = max(1, min(workers or _cores(), len(views)))
+    workers = max(1, min(workers or default_workers(), len(views)))
     bar = tqdm(total=len(views), desc="project", unit="view", disable=None if progress else True, file=sys.stderr)
     with ThreadPoolExecutor(workers) as pool:
         # numpy releases the GIL in the heavy steps of `gather` (on the case study 205 s of work took
@@ -539,7 +527,7 @@ def project_labels(
             result.views_used.append(view.name)
             t_read += times[0]
             t_proj += times[1]
-            t_depth += times[1] + times[2]
+            t_depth += times[2]
             t_fuse += times[3] + time.perf_counter() - t2
     bar.close()
 
@@ -577,7 +565,7 @@ def project_labels(
     result.timings = {
         "read_s": t_read,
         "project_s": t_proj,
-        "depth_s": t_depth - t_proj,
+        "depth_s": t_depth,
         "fusion_s": t_fuse,
         "total_s": time.perf_counter() - t_start,
     }
