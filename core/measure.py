@@ -23,10 +23,13 @@ Steps, all on a grid of cell size GS in the ground-registered frame:
    and take plain distances. Cells whose centre is on an object count fully; outline cells and
    cells that hold an object's points count by the share of 3 x 3 samples inside.
    Counting every cell that merely holds a point would grow each object by a third of a cell
-   along its whole outline. One-cell gaps are closed and enclosed holes filled. Connected
-   components (8-neighbour) per class are the objects; fragments smaller than
-   `min_object_area_m2` (0.02 m2: 8 cells at 5 cm) or with fewer than `min_object_points` (20)
-   points are dropped as labelling noise. Objects of one class that touch are one object.
+   along its whole outline. Background points more than `hidden_margin_m` (or the noise band)
+   under an object's ring-fitted base and more than `hidden_inset_m` inside its outline take no
+   part: the ground there cannot be seen, and they are stereo mismatches of the ground beside it.
+   One-cell gaps are closed and enclosed holes filled. Connected components (8-neighbour) per
+   class are the objects; fragments smaller than `min_object_area_m2` (0.02 m2: 8 cells at 5 cm)
+   or with fewer than `min_object_points` (20) points are dropped as labelling noise. Objects of
+   one class that touch are one object.
 4. Base under each object: `global` is the registered plane; `local` fits a plane (least squares
    with MAD rejection) to the ground cells in a ring `ring_gap_m`..`ring_gap_m + ring_width_m`
    around the footprint, widening the ring when it holds too few ground cells and falling back
@@ -71,6 +74,8 @@ class MeasureParams:
     min_object_area_m2: float = 0.02
     min_object_points: int = 20
     max_gap_m: float | None = None  # None: one grid cell
+    hidden_margin_m: float = 0.05  # background this far under an object's base is a mismatch (or the noise band)
+    hidden_inset_m: float = 0.20  # ... but only this far inside the outline: the stereo smears outlines
 
     def __post_init__(self) -> None:
         if not (self.grid_size > 0 and math.isfinite(self.grid_size)):
@@ -342,7 +347,13 @@ class _PlanCover:
 
 
 def _plan_cover(
-    q: np.ndarray, cls: np.ndarray, grid: _Grid, classes: ClassTable, params: MeasureParams, candidates: np.ndarray
+    q: np.ndarray,
+    cls: np.ndarray,
+    grid: _Grid,
+    classes: ClassTable,
+    params: MeasureParams,
+    candidates: np.ndarray,
+    hidden: np.ndarray,
 ) -> _PlanCover:
     from scipy import ndimage
 
@@ -356,7 +367,7 @@ def _plan_cover(
     plan_points = np.flatnonzero(cls != 0)
     plan_points = plan_points[~(steep_points(q[plan_points]) & walled[plan_points])]
     region = ndimage.binary_dilation(candidates, structure=np.ones((3, 3), bool), iterations=2).ravel()
-    ground_points = np.flatnonzero((cls == 0) & region[grid.cell])
+    ground_points = np.flatnonzero((cls == 0) & ~hidden & region[grid.cell])
     max_gap = params.max_gap_m if params.max_gap_m is not None else gs
     classify = _PlanClassifier(q[plan_points], cls[plan_points], walled[plan_points], q[ground_points], max_gap)
     cx, cy = grid.centres(rows, cols)
@@ -420,6 +431,48 @@ def _local_base(site: _Site, win: tuple[slice, slice], footprint: np.ndarray, fx
                         "for a local base; used the global plane")  # fmt: skip
     ring_heights = ground_w[ring] if n_ring else np.array([site.plane.rms])
     return np.zeros(len(fx)), float(np.sqrt(np.mean(ring_heights**2))), kind
+
+
+def _hidden_ground(q: np.ndarray, cls: np.ndarray, site: _Site, classes: ClassTable, margin: float) -> np.ndarray:
+    """Background points well inside a debris object's outline and more than `margin` below its base.
+
+    Nobody can see the ground under a plywood stack. Background points there are stereo
+    mismatches of the ground beside it, pushed along their rays under the object, and each one
+    would claim a patch of the object's plan for the ground: on the case study's cloud they took
+    7-18 % off the area of every large stack. The base is the ring fit the volume uses. Only the
+    footprint `hidden_inset_m` in from the outline (the cells holding the class's points) counts:
+    the stereo smears outlines outward by up to about that much, and the ground beside an object,
+    however noisy, is real ground that must keep its share of the outline cells.
+    """
+    from scipy import ndimage
+
+    grid, params = site.grid, site.params
+    square = np.ones((3, 3), bool)
+    base = np.full(grid.shape, -np.inf)
+    min_cells = params.min_object_area_m2 / (grid.size * grid.size)
+    pad = int(math.ceil((params.ring_gap_m + 4 * params.ring_width_m) / grid.size)) + 2
+    inset = max(int(round(params.hidden_inset_m / grid.size)), 1)
+    for debris in classes.debris:
+        occupied = np.zeros(grid.shape, dtype=bool)
+        occupied.ravel()[grid.cell[cls == debris.id]] = True
+        labels, _ = ndimage.label(ndimage.binary_fill_holes(ndimage.binary_closing(occupied, square)), square)
+        for k, sl in enumerate(ndimage.find_objects(labels), start=1):
+            win = (slice(max(sl[0].start - pad, 0), min(sl[0].stop + pad, grid.ny)),
+                   slice(max(sl[1].start - pad, 0), min(sl[1].stop + pad, grid.nx)))  # fmt: skip
+            footprint = labels[win] == k
+            if footprint.sum() < min_cells:
+                continue
+            inner = ndimage.binary_erosion(footprint, square, iterations=inset)
+            rows, cols = np.nonzero(inner)
+            fx, fy = grid.centres(rows + win[0].start, cols + win[1].start)
+            heights, _, kind = _local_base(site, win, footprint, fx, fy, debris.name, [])
+            if kind == "local" and len(rows):
+                window = base[win]
+                window[rows, cols] = np.maximum(window[rows, cols], heights)
+    ground = np.flatnonzero(cls == 0)
+    hidden = np.zeros(len(q), dtype=bool)
+    hidden[ground] = q[ground, 2] < base.ravel()[grid.cell[ground]] - margin
+    return hidden
 
 
 def _measure_component(
@@ -506,7 +559,9 @@ def measure_cloud(
         debris_halo=ndimage.binary_dilation(occupied_debris, structure=square, iterations=2),
         to_site=lambda p: p @ rot + plane.point + shift,
     )
-    plan = _plan_cover(q, cls, grid, classes, params, ndimage.binary_dilation(occupied_debris, structure=square))
+    hidden = _hidden_ground(q, cls, site, classes, max(params.hidden_margin_m, params.noise_band_sigmas * noise))
+    candidates = ndimage.binary_dilation(occupied_debris, structure=square)
+    plan = _plan_cover(q, cls, grid, classes, params, candidates, hidden)
 
     warnings: list[str] = []
     records: list[dict] = []

@@ -149,3 +149,32 @@ def test_sparse_noisy_stereo_cloud_keeps_stacks_and_boxes_unbiased():
     for obj in result.objects:
         true = truth_of(site, cloud, result.instance, obj.id)
         assert obj.volume_m3 == pytest.approx(true.envelope_volume, rel=0.06), (obj.class_name, true.envelope_volume)
+
+
+def test_stereo_mismatches_under_a_stack_do_not_eat_its_footprint():
+    # Stereo puts a few ground pixels beside a stack along their rays under it: background points
+    # 5-30 cm below the ground inside the outline (about 100 per m2 on the case study). Each one
+    # took a patch of the plan for the ground, and stacks came out 7-18 % small in area. Those
+    # within hidden_inset_m of the outline stay: there they are as low as the real ground beside it.
+    stack = SiteObject("box", 4, 0.0, 0.0, 8 * FT, 4 * FT, 20 * 0.018, yaw_deg=25.0)
+    site = SyntheticSite((-4.0, 4.0, -3.5, 3.5), [GroundPlane(4.0, 60.0)], [stack])
+    cloud = sample_site(site, spacing=0.02, noise=0.01, seed=3)
+    rng = np.random.default_rng(4)
+    n = int(100 * stack.length * stack.width)
+    inset = MeasureParams().hidden_inset_m + 0.05
+    along = rng.uniform(-0.5, 0.5, n) * (stack.length - 2 * inset)
+    across = rng.uniform(-0.5, 0.5, n) * (stack.width - 2 * inset)
+    yaw = math.radians(stack.yaw_deg)
+    x = along * math.cos(yaw) - across * math.sin(yaw)
+    y = along * math.sin(yaw) + across * math.cos(yaw)
+    z = site.ground_height(x, y) - rng.uniform(0.05, 0.30, n)
+    buried = np.zeros(n, dtype=cloud.points.dtype)
+    buried["x"], buried["y"], buried["z"] = x, y, z
+    noisy = PointCloud(np.concatenate([cloud.points, buried]), cloud.geo)
+
+    result = measure_cloud(noisy, CLASSES)
+    assert len(result.objects) == 1
+    assert result.objects[0].volume_m3 == pytest.approx(stack.envelope_volume, rel=0.03)
+    # The same points taken for ground: the check above is what tells the two apart.
+    trusting = measure_cloud(noisy, CLASSES, MeasureParams(hidden_margin_m=math.inf))
+    assert trusting.objects[0].volume_m3 < 0.95 * stack.envelope_volume
