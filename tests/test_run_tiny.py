@@ -136,7 +136,11 @@ def test_las_and_geojson_read_back_with_the_run_values(runs):
         lon, lat = np.asarray(feature["geometry"]["coordinates"][0]).T
         east, north, _ = site_frame.enu_from_geodetic(lat, lon, np.zeros_like(lat)).T
         true_xy = np.asarray(matched[props["id"]]["pose"]["position_m"][:2])
-        assert np.hypot(east.mean() - true_xy[0], north.mean() - true_xy[1]) < 0.5
+        # Its area centroid, not the mean of its vertices: those crowd where the outline bends.
+        cross = east * np.roll(north, -1) - np.roll(east, -1) * north
+        centroid = np.array([((east + np.roll(east, -1)) * cross).sum(), ((north + np.roll(north, -1)) * cross).sum()])
+        centroid /= 3 * cross.sum()
+        assert np.hypot(*(centroid - true_xy)) < 0.3
 
 
 @pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no shipped model yet (scripts/train_segmenter.py)")
