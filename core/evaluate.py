@@ -121,6 +121,7 @@ def evaluate(workdir: str | os.PathLike[str], sitedir: str | os.PathLike[str], c
 
     result: dict = {"objects": sorted(objects, key=lambda o: o["truth"]), "missed": missed, "false_objects": false}
     true_cams = sitedir / "truth" / "cameras"
+    sim = None
     if (workdir / "sparse").is_dir() and true_cams.is_dir():
         run_c, true_c = _camera_centres(workdir / "sparse"), _camera_centres(true_cams)
         names = sorted(set(run_c) & set(true_c))
@@ -137,11 +138,18 @@ def evaluate(workdir: str | os.PathLike[str], sitedir: str | os.PathLike[str], c
 
         true_cloud, run_cloud = read_ply(cloud_path), read_ply(labelled)
         pts = _to_site(run_cloud.xyz, run_cloud.geo, site_geo, str(labelled))
-        # The run sits a GPS error away from the truth: take that offset out before pairing points.
+        # The run sits a GPS error away from the truth, in position and in scale: a 1 % scale error
+        # puts the points at the edge of a 30 m site 15 cm off, past the pairing distance. The
+        # similarity of the camera centres takes both out; the objects' offset only the shift.
         shift = np.zeros(3)
-        if offsets:
-            shift[:2] = np.median(np.array(offsets), axis=0)
-        dist, index = cKDTree(true_cloud.xyz).query(pts + shift, k=1, workers=-1)
+        if sim is not None:
+            aligned, alignment = sim.apply(pts), "camera similarity"
+            shift = sim.apply(pts.mean(axis=0)) - pts.mean(axis=0)
+        else:
+            if offsets:
+                shift[:2] = np.median(np.array(offsets), axis=0)
+            aligned, alignment = pts + shift, "object offsets"
+        dist, index = cKDTree(true_cloud.xyz).query(aligned, k=1, workers=-1)
         near = dist < 0.1
         ids = [c.id for c in classes.classes]
         confusion = np.zeros((len(ids), len(ids)), dtype=np.int64)
@@ -151,7 +159,15 @@ def evaluate(workdir: str | os.PathLike[str], sitedir: str | os.PathLike[str], c
         names = [classes[i].name for i in ids]
         result["label_confusion"] = {"classes": names, "rows_truth_cols_run": confusion.tolist()}
         result["label_accuracy"] = float(np.trace(confusion) / max(confusion.sum(), 1))
+        # Most points are ground, so the accuracy says little about the debris: IoU per class does.
+        union = confusion.sum(axis=0) + confusion.sum(axis=1) - np.diag(confusion)
+        iou = np.where(union > 0, np.diag(confusion) / np.maximum(union, 1), np.nan)
+        result["label_iou"] = {n: (None if np.isnan(v) else float(v)) for n, v in zip(names, iou, strict=True)}
+        debris_iou = [v for c, v in zip(classes.classes, iou, strict=True) if c.id != 0 and not np.isnan(v)]
+        result["debris_label_iou_mean"] = float(np.mean(debris_iou)) if debris_iou else None
         result["points_compared"] = int(near.sum())
+        result["points_compared_share"] = float(near.mean()) if len(near) else 0.0
+        result["label_alignment"] = alignment
         result["plan_offset_m"] = float(np.hypot(*shift[:2]))
     if run_path.name == "risk.ply":
         ranking = _ranking(objects, rows, truth, classes, measured.meta)

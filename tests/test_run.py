@@ -30,6 +30,12 @@ def test_run_finds_every_object_and_measures_the_stacks(run_dir, capsys):
     # GPS alone (0.5 m noise per photo) fixes the scale to about 1 %; control points do better.
     assert abs(result["scale_error"]) < 0.02
     assert result["label_accuracy"] > 0.95
+    # The labels are paired with the truth's points after the camera similarity: with only the
+    # objects' offset taken out, the 1 % scale error left 6 % of the points within 10 cm of one.
+    assert result["label_alignment"] == "camera similarity"
+    assert result["points_compared_share"] > 0.4, result["points_compared_share"]
+    # Seen 0.81 with true masks: what the projection loses at outlines and on the stereo's smear.
+    assert result["debris_label_iou_mean"] > 0.7, result["label_iou"]
     for obj in result["objects"]:
         if obj["class"] == "plywood":  # every stack here is 0.5 m3 or more
             # Seen: -4.6 to -0.2 % (the noise-wide band costs the demo's stacks 1 to 3 points and
