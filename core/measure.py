@@ -13,7 +13,9 @@ Steps, all on a grid of cell size GS in the ground-registered frame:
    cell a narrower band makes each cell's top its highest point and its ground its lowest: the
    plywood stack of a 16-view test site came out 29 % high that way, 3 % with the wide band.
    Rods (pipes, girders) keep `top_band_m`: their top is a crest, and a wide band reaches down
-   their sides.
+   their sides. A sheet stack's top is flat, so a cell of it whose top stands `stray_rise_m` over
+   its neighbours' median on a band of a few points has a stray point for a top, and takes that
+   median instead.
 3. Footprints: a location belongs to an object of class c when the nearest debris point is of
    class c and nearer than the nearest ground point. For objects with walls (boxes, sheets,
    beams) wall points (tilted more than 70 degrees) are left out, as they stand on the outline,
@@ -76,6 +78,8 @@ class MeasureParams:
     max_gap_m: float | None = None  # None: one grid cell
     hidden_margin_m: float = 0.05  # background this far under an object's base is a mismatch (or the noise band)
     hidden_inset_m: float = 0.20  # ... but only this far inside the outline: the stereo smears outlines
+    stray_rise_m: float = 0.10  # a sheet stack's cell top this far (or two bands) over its neighbours' is a stray
+    stray_max_points: int = 3  # ... when its band holds no more points than this
 
     def __post_init__(self) -> None:
         if not (self.grid_size > 0 and math.isfinite(self.grid_size)):
@@ -475,6 +479,36 @@ def _hidden_ground(q: np.ndarray, cls: np.ndarray, site: _Site, classes: ClassTa
     return hidden
 
 
+def _strays_to_neighbours(grid: _Grid, cells: np.ndarray, top: np.ndarray, count: np.ndarray, rise: float,
+                          max_points: int, radius: int = 2) -> np.ndarray:  # fmt: skip
+    """Cell tops with the strays replaced by the median top of the neighbouring cells.
+
+    The top of a sheet stack is flat. A cell whose top stands `rise` over the median of its
+    (2 radius + 1)^2 - 1 neighbours' tops (cells of the same class), on a band of no more than
+    `max_points` points, has a stray point for its top: on the case study's cloud, one point
+    13-18 cm over the stack in 5-8 % of every stack's cells, which made one stack 16 % high.
+    """
+    index = grid.raster(cells, np.arange(len(cells), dtype=np.float64), -1).astype(np.int64)
+    rows, cols = cells // grid.nx, cells % grid.nx
+    around = np.full((len(cells), (2 * radius + 1) ** 2 - 1), np.nan)
+    k = 0
+    for dr in range(-radius, radius + 1):
+        for dc in range(-radius, radius + 1):
+            if dr == 0 and dc == 0:
+                continue
+            r, c = rows + dr, cols + dc
+            inside = (r >= 0) & (r < grid.ny) & (c >= 0) & (c < grid.nx)
+            j = np.full(len(cells), -1, dtype=np.int64)
+            j[inside] = index[r[inside], c[inside]]
+            around[j >= 0, k] = top[j[j >= 0]]
+            k += 1
+    some = np.isfinite(around).any(axis=1)
+    median = np.full(len(cells), np.nan)
+    median[some] = np.nanmedian(around[some], axis=1)
+    stray = some & (count <= max_points) & (top > median + rise)
+    return np.where(stray, median, top)
+
+
 def _measure_component(
     site: _Site,
     win: tuple[slice, slice],
@@ -575,6 +609,9 @@ def measure_cloud(
         # A rod's top is a crest, not a plane: a band as wide as the noise reaches down its sides.
         t_band = params.top_band_m if debris.shape == "rod" else wide_band
         t_cells, t_top, t_std, t_count = _group_stats(grid.cell[of_class], q[of_class, 2], t_band, True)
+        if debris.shape == "sheet":
+            t_top = _strays_to_neighbours(grid, t_cells, t_top, t_count, max(params.stray_rise_m, 2 * t_band),
+                                          params.stray_max_points)  # fmt: skip
         top = grid.raster(t_cells, t_top)
         top_var = grid.raster(t_cells, t_std**2 / t_count, 0.0)
         occupied = np.zeros(grid.shape, dtype=bool)

@@ -178,3 +178,29 @@ def test_stereo_mismatches_under_a_stack_do_not_eat_its_footprint():
     # The same points taken for ground: the check above is what tells the two apart.
     trusting = measure_cloud(noisy, CLASSES, MeasureParams(hidden_margin_m=math.inf))
     assert trusting.objects[0].volume_m3 < 0.95 * stack.envelope_volume
+
+
+def test_stray_points_above_a_stack_do_not_raise_its_top():
+    # Stray points float over a stack's top: on the case study one point 13-18 cm up in 5-8 % of
+    # the cells. As the highest point of its cell each one set that cell's top.
+    stack = SiteObject("box", 4, 0.0, 0.0, 8 * FT, 4 * FT, 20 * 0.018, yaw_deg=25.0)
+    site = SyntheticSite((-4.0, 4.0, -3.5, 3.5), [GroundPlane(4.0, 60.0)], [stack])
+    cloud = sample_site(site, spacing=0.02, noise=0.01, seed=3)
+    rng = np.random.default_rng(5)
+    n = int(0.08 * stack.length * stack.width / 0.05**2)  # in about one cell of 12
+    along = rng.uniform(-0.5, 0.5, n) * stack.length
+    across = rng.uniform(-0.5, 0.5, n) * stack.width
+    yaw = math.radians(stack.yaw_deg)
+    x = along * math.cos(yaw) - across * math.sin(yaw)
+    y = along * math.sin(yaw) + across * math.cos(yaw)
+    stray = np.zeros(n, dtype=cloud.points.dtype)
+    stray["x"], stray["y"] = x, y
+    stray["z"] = site.ground_height(x, y) + stack.height + rng.uniform(0.15, 0.5, n)
+    stray["class"] = 4
+    noisy = PointCloud(np.concatenate([cloud.points, stray]), cloud.geo)
+
+    result = measure_cloud(noisy, CLASSES)
+    assert len(result.objects) == 1
+    assert result.objects[0].volume_m3 == pytest.approx(stack.envelope_volume, rel=0.02)
+    trusting = measure_cloud(noisy, CLASSES, MeasureParams(stray_rise_m=math.inf))
+    assert trusting.objects[0].volume_m3 > 1.04 * stack.envelope_volume
