@@ -1,9 +1,10 @@
 """Compare a run with a synthetic site's truth: volumes per object, 3D label confusion, misses, scale.
 
-Both sides are brought into the site's local frame through their geographic origins (the run's is
-fitted to noisy GPS, so a few decimetres of offset are expected). Objects match by class and plan
-distance (nearest first, within `match_m`). The scale error is that of the similarity from the
-run's camera centres to the true ones.
+Both sides are brought into the site's local frame through their geographic origins, then the run
+through the similarity of its camera centres onto the true ones: the run is fitted to noisy GPS, so
+its frame can be a metre off and about 1 % off in scale, which is the georeferencing's error and
+not the measuring's. Objects match by class and plan distance (nearest first, within `match_m`),
+3D labels by the nearest true point within 10 cm. The scale error is that similarity's.
 
 The ranking compares the action list (the report's order: the weakest category that moves an
 object first, then its energy at category 3) with the list the true objects would give, run
@@ -94,6 +95,23 @@ def evaluate(workdir: str | os.PathLike[str], sitedir: str | os.PathLike[str], c
     run_xyz = np.array([[r["x"], r["y"], r["z"]] for r in rows]).reshape(-1, 3)
     run_site = _to_site(run_xyz, measured.geo, site_geo, str(run_path)) if len(rows) else run_xyz
     true_objects = [o for o in truth["objects"] if o["is_debris"]]
+    # The run is georeferenced from noisy GPS: with few photos its frame can sit a metre or more off
+    # the truth's, and 1 % off in scale. The similarity of its camera centres onto the true ones takes
+    # that out before objects and points are paired (without it, the match distance would have to
+    # swallow the GPS error).
+    true_cams = sitedir / "truth" / "cameras"
+    sim, georef = None, {}
+    if (workdir / "sparse").is_dir() and true_cams.is_dir():
+        run_c, true_c = _camera_centres(workdir / "sparse"), _camera_centres(true_cams)
+        names = sorted(set(run_c) & set(true_c))
+        if len(names) >= 3:
+            src = _to_site(np.array([run_c[n] for n in names]), measured.geo, site_geo, "sparse")
+            dst = np.array([true_c[n] for n in names])
+            sim = umeyama(src, dst, with_scale=True)
+            georef = {"scale_error": float(sim.scale - 1),
+                      "camera_offset_m": float(np.median(np.linalg.norm(src - dst, axis=1)))}  # fmt: skip
+            if len(rows):
+                run_site = sim.apply(run_site)
 
     pairs = []
     for ti, obj in enumerate(true_objects):
@@ -119,18 +137,8 @@ def evaluate(workdir: str | os.PathLike[str], sitedir: str | os.PathLike[str], c
     missed = [true_objects[i]["name"] for i in range(len(true_objects)) if i not in matched_t]
     false = [rows[i]["id"] for i in range(len(rows)) if i not in matched_r]
 
-    result: dict = {"objects": sorted(objects, key=lambda o: o["truth"]), "missed": missed, "false_objects": false}
-    true_cams = sitedir / "truth" / "cameras"
-    sim = None
-    if (workdir / "sparse").is_dir() and true_cams.is_dir():
-        run_c, true_c = _camera_centres(workdir / "sparse"), _camera_centres(true_cams)
-        names = sorted(set(run_c) & set(true_c))
-        if len(names) >= 3:
-            src = _to_site(np.array([run_c[n] for n in names]), measured.geo, site_geo, "sparse")
-            dst = np.array([true_c[n] for n in names])
-            sim = umeyama(src, dst, with_scale=True)
-            result["scale_error"] = float(sim.scale - 1)
-            result["camera_offset_m"] = float(np.median(np.linalg.norm(src - dst, axis=1)))
+    result: dict = {"objects": sorted(objects, key=lambda o: o["truth"]), "missed": missed, "false_objects": false,
+                    **georef}  # fmt: skip
     cloud_path = sitedir / "truth" / "cloud.ply"
     labelled = workdir / "labelled.ply"
     if cloud_path.is_file() and labelled.is_file():

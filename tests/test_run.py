@@ -29,6 +29,9 @@ def test_run_finds_every_object_and_measures_the_stacks(run_dir, capsys):
     assert result["summary"] == {**result["summary"], "matched": 12, "missed": 0, "false": 0}
     # GPS alone (0.5 m noise per photo) fixes the scale to about 1 %; control points do better.
     assert abs(result["scale_error"]) < 0.02
+    # Objects are paired after the camera similarity, so what is left of their distance is the
+    # measuring's (seen: median 0.15 m), not the GPS's 0.8 m offset of the whole run.
+    assert sorted(o["distance_m"] for o in result["objects"])[len(result["objects"]) // 2] < 0.3
     assert result["label_accuracy"] > 0.95
     # The labels are paired with the truth's points after the camera similarity: with only the
     # objects' offset taken out, the 1 % scale error left 6 % of the points within 10 cm of one.
