@@ -76,9 +76,13 @@ def run_evaluate(args: argparse.Namespace) -> int:
     print(f"matched {s['matched']}, missed {s['missed']}, false {s['false']}; scale error "
           f"{100 * result.get('scale_error', float('nan')):+.2f} %; 3D label accuracy "
           f"{100 * result.get('label_accuracy', float('nan')):.1f} %, debris mean IoU "
-          f"{result.get('debris_label_iou_mean') or float('nan'):.2f}")  # fmt: skip
+          f"{_or_nan(result.get('debris_label_iou_mean')):.2f}")  # fmt: skip
     print(f"wrote {args.workdir / 'evaluation.json'}")
     return 0
+
+
+def _or_nan(value: float | None) -> float:
+    return float("nan") if value is None else value
 
 
 def _checksums(images: list[Path]) -> dict[str, str]:

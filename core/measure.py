@@ -488,20 +488,10 @@ def _strays_to_neighbours(grid: _Grid, cells: np.ndarray, top: np.ndarray, count
     `max_points` points, has a stray point for its top: on the case study's cloud, one point
     13-18 cm over the stack in 5-8 % of every stack's cells, which made one stack 16 % high.
     """
-    index = grid.raster(cells, np.arange(len(cells), dtype=np.float64), -1).astype(np.int64)
-    rows, cols = cells // grid.nx, cells % grid.nx
-    around = np.full((len(cells), (2 * radius + 1) ** 2 - 1), np.nan)
-    k = 0
-    for dr in range(-radius, radius + 1):
-        for dc in range(-radius, radius + 1):
-            if dr == 0 and dc == 0:
-                continue
-            r, c = rows + dr, cols + dc
-            inside = (r >= 0) & (r < grid.ny) & (c >= 0) & (c < grid.nx)
-            j = np.full(len(cells), -1, dtype=np.int64)
-            j[inside] = index[r[inside], c[inside]]
-            around[j >= 0, k] = top[j[j >= 0]]
-            k += 1
+    tops = np.pad(grid.raster(cells, top), radius, constant_values=np.nan)
+    rows, cols = cells // grid.nx + radius, cells % grid.nx + radius
+    shifts = [(dr, dc) for dr in range(-radius, radius + 1) for dc in range(-radius, radius + 1) if dr or dc]
+    around = np.stack([tops[rows + dr, cols + dc] for dr, dc in shifts], axis=1)
     some = np.isfinite(around).any(axis=1)
     median = np.full(len(cells), np.nan)
     median[some] = np.nanmedian(around[some], axis=1)

@@ -151,6 +151,14 @@ def test_sparse_noisy_stereo_cloud_keeps_stacks_and_boxes_unbiased():
         assert obj.volume_m3 == pytest.approx(true.envelope_volume, rel=0.06), (obj.class_name, true.envelope_volume)
 
 
+def _within_plan(obj: SiteObject, n: int, rng: np.random.Generator, inset: float = 0.0):
+    """x, y of n points uniform over an object's plan rectangle, `inset` in from its outline."""
+    along = rng.uniform(-0.5, 0.5, n) * (obj.length - 2 * inset)
+    across = rng.uniform(-0.5, 0.5, n) * (obj.width - 2 * inset)
+    yaw = math.radians(obj.yaw_deg)
+    return along * math.cos(yaw) - across * math.sin(yaw), along * math.sin(yaw) + across * math.cos(yaw)
+
+
 def test_stereo_mismatches_under_a_stack_do_not_eat_its_footprint():
     # Stereo puts a few ground pixels beside a stack along their rays under it: background points
     # 5-30 cm below the ground inside the outline (about 100 per m2 on the case study). Each one
@@ -161,12 +169,7 @@ def test_stereo_mismatches_under_a_stack_do_not_eat_its_footprint():
     cloud = sample_site(site, spacing=0.02, noise=0.01, seed=3)
     rng = np.random.default_rng(4)
     n = int(100 * stack.length * stack.width)
-    inset = MeasureParams().hidden_inset_m + 0.05
-    along = rng.uniform(-0.5, 0.5, n) * (stack.length - 2 * inset)
-    across = rng.uniform(-0.5, 0.5, n) * (stack.width - 2 * inset)
-    yaw = math.radians(stack.yaw_deg)
-    x = along * math.cos(yaw) - across * math.sin(yaw)
-    y = along * math.sin(yaw) + across * math.cos(yaw)
+    x, y = _within_plan(stack, n, rng, inset=MeasureParams().hidden_inset_m + 0.05)
     z = site.ground_height(x, y) - rng.uniform(0.05, 0.30, n)
     buried = np.zeros(n, dtype=cloud.points.dtype)
     buried["x"], buried["y"], buried["z"] = x, y, z
@@ -188,11 +191,7 @@ def test_stray_points_above_a_stack_do_not_raise_its_top():
     cloud = sample_site(site, spacing=0.02, noise=0.01, seed=3)
     rng = np.random.default_rng(5)
     n = int(0.08 * stack.length * stack.width / 0.05**2)  # in about one cell of 12
-    along = rng.uniform(-0.5, 0.5, n) * stack.length
-    across = rng.uniform(-0.5, 0.5, n) * stack.width
-    yaw = math.radians(stack.yaw_deg)
-    x = along * math.cos(yaw) - across * math.sin(yaw)
-    y = along * math.sin(yaw) + across * math.cos(yaw)
+    x, y = _within_plan(stack, n, rng)
     stray = np.zeros(n, dtype=cloud.points.dtype)
     stray["x"], stray["y"] = x, y
     stray["z"] = site.ground_height(x, y) + stack.height + rng.uniform(0.15, 0.5, n)
