@@ -228,3 +228,47 @@ def test_calibrated_model_adds_its_offsets_to_the_logits(tmp_path):
     x = np.random.default_rng(0).random((1, 3, 8, 8), np.float32)
     run = lambda m: m.session.run(None, {m.input_name: x})[0]  # noqa: E731
     np.testing.assert_allclose(run(shifted), run(plain) + bias[None, :, None, None], atol=1e-6)
+
+
+def _script(name):
+    from importlib.util import module_from_spec, spec_from_file_location
+
+    spec = spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
+    module = module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_chain_calibration_adds_its_shifts_to_the_offsets_already_there(tmp_path):
+    calibrate, chain = _script("calibrate_segmenter"), _script("calibrate_chain")
+    path = _linear_model(tmp_path, metadata={**IDENTITY_META, "input_size": 96})
+    first = np.array([0, 0.4, -0.3, 0, 1.0, -2.0], np.float32)
+    calibrated = calibrate.with_logit_bias(path, first, {**IDENTITY_META, "logit_bias": first.tolist()})
+    onnx.save(calibrated, tmp_path / "a.onnx")
+    shift = np.array([0, 0, 1.5, 0, -0.5, 0], np.float32)
+    proto = chain.with_added_bias(tmp_path / "a.onnx", shift, {**IDENTITY_META, "logit_bias": (first + shift).tolist()})
+    onnx.save(proto, tmp_path / "b.onnx")
+    # One offset node, not a second one stacked on it: the graph keeps its shape.
+    assert [n.op_type for n in proto.graph.node] == [n.op_type for n in onnx.load(tmp_path / "a.onnx").graph.node]
+    plain, shifted = load_segmenter(path, CLASSES), load_segmenter(tmp_path / "b.onnx", CLASSES)
+    x = np.random.default_rng(1).random((1, 3, 8, 8), np.float32)
+    run = lambda m: m.session.run(None, {m.input_name: x})[0]  # noqa: E731
+    np.testing.assert_allclose(run(shifted), run(plain) + (first + shift)[None, :, None, None], atol=1e-6)
+    with pytest.raises(SystemExit, match="no output offsets"):
+        chain.with_added_bias(path, shift, IDENTITY_META)
+
+
+def test_chain_calibration_masks_take_the_shift_in_log_probability(tmp_path):
+    chain = _script("calibrate_chain")
+    probs = np.zeros((3, 2, 2), np.float16)
+    # A pixel at p(toilet) = 0.3 against background 0.7 turns toilet under a shift of log(0.7/0.3) + a bit.
+    probs[:, 0, 0], probs[:, 0, 1] = (0.7, 0.3, 0), (0.2, 0.8, 0)
+    probs[:, 1, 0], probs[:, 1, 1] = (0.5, 0, 0.5), (1, 0, 0)
+    np.savez(tmp_path / "v.npz", probs=probs, class_ids=np.array([0, 2, 4], np.uint8))
+    shift = np.zeros(256, np.float32)
+    chain.write_masks(tmp_path, shift, tmp_path / "m0")
+    shift[2] = np.log(0.7 / 0.3) + 0.05
+    chain.write_masks(tmp_path, shift, tmp_path / "m1")
+    read = lambda d: cv2.imread(str(tmp_path / d / "v.png"), cv2.IMREAD_UNCHANGED)  # noqa: E731
+    np.testing.assert_array_equal(read("m0"), [[0, 2], [0, 0]])  # the tie at (1, 0) goes to the first channel
+    np.testing.assert_array_equal(read("m1"), [[2, 2], [0, 0]])

@@ -1,0 +1,224 @@
+"""Fit the segmenter's class offsets for what the chain measures: volumes on held-out survey sites.
+
+    python scripts/calibrate_chain.py MODEL.onnx --site SITEDIR RUNDIR [--site ...] -o OUT.onnx
+        [--classes portable_toilet plywood] [--shifts -1 -0.5 0 0.5 1 1.5 2 2.5 3]
+        [--objective volume|iou] [--min-volume 0.1] [--work DIR]
+
+`calibrate_segmenter.py` fits offsets for per-pixel IoU on small renders. The chain asks something
+else of the labels: the projection gives a point the class most views give it, and the volume of an
+object is the sum of heights over the cells its points label. A class whose edges the network
+calls with less confidence than its middle loses every cell along its outline in most views, and
+with it a share of the volume that grows as the object shrinks in the image. Per-pixel IoU
+hardly sees that loss.
+
+For each SITEDIR (a synthetic site never used in training, rendered at survey resolution) and
+RUNDIR (a `debris-twin run` of its images; only its reconstruction is used), this script runs
+`segment --probs` once, then for every shift s in --shifts and every class of --classes adds s to
+that class's log-probability, writes the masks, and projects, measures and evaluates them against
+the site's truth. The classes are shifted together in one trial: their objects lie apart, so a
+trial scores each class on its own objects and points. Per class it keeps the shift that gives the
+smallest median absolute volume error of its objects of --min-volume or more (--objective volume),
+or the largest 3D label IoU (--objective iou); ties go to the smaller shift. A last run with the
+chosen shifts together is reported, and the shifts are added to the model's output offsets. The
+metadata records the sites, the objective and the figures per trial.
+
+Judge the result on a site not used here (the case study, `scripts/bench_run.py`). Needs the `dev`
+or `train` extra (onnx). Every trial writes its masks and its measurement under --work
+(default: OUT's folder / calibrate_chain), so an interrupted calibration resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import json
+import os
+import shutil
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import onnx
+from onnx import numpy_helper
+from tqdm import tqdm
+
+from debris_twin.atomic import atomic_write
+from debris_twin.cli import main as cli
+from debris_twin.segment import METADATA_KEY, list_images, load_segmenter
+from debris_twin.tables import load_classes
+
+DEFAULT_SHIFTS = (-1.0, -0.5, 0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
+
+
+def _quiet_cli(argv: list[str]) -> None:
+    buffer = io.StringIO()
+    with contextlib.redirect_stdout(buffer), contextlib.redirect_stderr(buffer):
+        code = cli(argv)
+    if code != 0:
+        raise SystemExit(f"debris-twin {' '.join(argv)} failed ({code}):\n{buffer.getvalue()[-2000:]}")
+
+
+def write_masks(probs_dir: Path, shift: np.ndarray, out_dir: Path) -> None:
+    """Label images from `segment --probs` files with `shift` (indexed by class id) added to the log-probabilities."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for npz in sorted(probs_dir.glob("*.npz")):
+        with np.load(npz) as data:
+            probs, ids = data["probs"], data["class_ids"]
+        log_probs = np.log(np.maximum(probs.astype(np.float32), 1e-8)) + shift[ids][:, None, None]
+        labels = ids[np.argmax(log_probs, axis=0)].astype(np.uint8)
+        tmp = out_dir / f".{npz.stem}.tmp.png"
+        cv2.imwrite(str(tmp), labels)
+        os.replace(tmp, out_dir / f"{npz.stem}.png")
+
+
+def trial(site: Path, run: Path, probs: Path, shift: np.ndarray, work: Path) -> dict:
+    """Project, measure and evaluate one shift on one site; resumes from work/evaluation.json."""
+    done = work / "evaluation.json"
+    if done.is_file():
+        return json.loads(done.read_text())
+    work.mkdir(parents=True, exist_ok=True)
+    for name in ("run.json", "reconstruction.json"):
+        if (run / name).is_file():
+            shutil.copy(run / name, work / name)
+    if not (work / "sparse").exists():
+        (work / "sparse").symlink_to((run / "sparse").resolve())
+    write_masks(probs, shift, work / "masks")
+    _quiet_cli(["project", str(run / "dense" / "fused.ply"), "--model", str(run / "sparse"),
+                "--labels", str(work / "masks"), "-o", str(work / "labelled.ply")])  # fmt: skip
+    _quiet_cli(["measure", str(work / "labelled.ply"), "-o", str(work)])
+    _quiet_cli(["risk", str(work)])
+    _quiet_cli(["evaluate", str(work), str(site)])  # writes evaluation.json last
+    shutil.rmtree(work / "masks")
+    for bulky in ("labelled.ply", "measured.ply", "risk.ply"):
+        (work / bulky).unlink(missing_ok=True)
+    return json.loads(done.read_text())
+
+
+def pooled(per_site: list[dict], class_name: str, min_volume: float) -> dict:
+    """One class's figures over all sites: the median over all their objects, the mean IoU."""
+    errors = [
+        abs(o["volume_error"]) for ev in per_site for o in ev["objects"]
+        if o["class"] == class_name and o["true_volume_m3"] >= min_volume
+    ]  # fmt: skip
+    ious = [ev["label_iou"][class_name] for ev in per_site if ev.get("label_iou", {}).get(class_name) is not None]
+    return {
+        "median_abs_volume_error": round(float(np.median(errors)), 4) if errors else None,
+        "objects": len(errors),
+        "label_iou": round(float(np.mean(ious)), 4) if ious else None,
+        "false_objects": int(sum(len(ev.get("false_objects", [])) for ev in per_site)),
+    }
+
+
+def with_added_bias(model_path: Path, extra: np.ndarray, metadata: dict) -> onnx.ModelProto:
+    """The model with `extra` (per output channel) added to its output offsets, and the given metadata."""
+    proto = onnx.load(str(model_path))
+    output = proto.graph.output[0].name
+    name = f"{output}_class_bias"
+    for k, init in enumerate(proto.graph.initializer):
+        if init.name == name:
+            bias = numpy_helper.to_array(init).astype(np.float32)
+            proto.graph.initializer[k].CopyFrom(numpy_helper.from_array(bias + extra.reshape(bias.shape), name))
+            break
+    else:
+        raise SystemExit(f"{model_path}: no output offsets ({name}); run scripts/calibrate_segmenter.py first")
+    del proto.metadata_props[:]
+    onnx.helper.set_model_props(proto, {METADATA_KEY: json.dumps(metadata)})
+    onnx.checker.check_model(proto)
+    return proto
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("model", type=Path)
+    parser.add_argument("--site", nargs=2, action="append", type=Path, required=True, metavar=("SITEDIR", "RUNDIR"))
+    parser.add_argument("-o", "--out", type=Path, required=True)
+    parser.add_argument("--classes", nargs="+", default=["portable_toilet", "plywood"])
+    parser.add_argument("--shifts", nargs="+", type=float, default=list(DEFAULT_SHIFTS))
+    parser.add_argument("--objective", choices=("volume", "iou"), default="volume")
+    parser.add_argument("--min-volume", type=float, default=0.1, metavar="M3")
+    parser.add_argument("--work", type=Path, default=None)
+    args = parser.parse_args()
+
+    classes = load_classes()
+    model = load_segmenter(args.model, classes)
+    by_name = {classes[i].name: i for i in model.class_ids.tolist()}
+    unknown = [c for c in args.classes if c not in by_name or by_name[c] == 0]
+    if unknown:
+        raise SystemExit(f"--classes: not debris classes of {args.model}: {', '.join(unknown)}")
+    for site, run in args.site:
+        for need in (site / "images", site / "truth" / "objects.json", run / "dense" / "fused.ply", run / "sparse"):
+            if not need.exists():
+                raise SystemExit(f"{need}: missing (SITEDIR must be a synthetic site, RUNDIR a debris-twin run of it)")
+    work = args.work or args.out.parent / "calibrate_chain"
+    shifts = sorted(set(args.shifts) | {0.0})
+
+    probs_dirs = []
+    for site, _ in args.site:
+        probs_dir = work / site.name / "probs"
+        if len(list(probs_dir.glob("*.npz"))) < len(list_images(site / "images")):
+            _quiet_cli(["segment", str(site / "images"), "-o", str(probs_dir), "--model", str(args.model), "--probs"])
+        probs_dirs.append(probs_dir)
+
+    def shift_vector(values: dict[str, float]) -> np.ndarray:
+        vector = np.zeros(256, np.float32)
+        for name, value in values.items():
+            vector[by_name[name]] = value
+        return vector
+
+    table: dict[str, dict[str, dict]] = {}
+    for s in tqdm(shifts, desc="shifts", unit="shift"):
+        runs = [
+            trial(site, run, probs, shift_vector({c: s for c in args.classes}), work / site.name / f"shift_{s:+g}")
+            for (site, run), probs in zip(args.site, probs_dirs, strict=True)
+        ]
+        table[f"{s:+g}"] = {c: pooled(runs, c, args.min_volume) for c in args.classes}
+
+    def badness(figures: dict, s: float) -> tuple[float, float]:
+        if args.objective == "iou":
+            value = -(figures["label_iou"] if figures["label_iou"] is not None else -1.0)
+        else:
+            value = figures["median_abs_volume_error"] if figures["median_abs_volume_error"] is not None else 1e9
+        return (round(value, 4), abs(s))
+
+    chosen = {c: min(shifts, key=lambda s, c=c: badness(table[f"{s:+g}"][c], s)) for c in args.classes}
+    chosen_name = "chosen_" + "_".join(f"{chosen[c]:+g}" for c in args.classes)
+    final_runs = [
+        trial(site, run, probs, shift_vector(chosen), work / site.name / chosen_name)
+        for (site, run), probs in zip(args.site, probs_dirs, strict=True)
+    ]
+    final = {c: pooled(final_runs, c, args.min_volume) for c in args.classes}
+
+    extra = np.array([chosen.get(classes[i].name, 0.0) for i in model.class_ids.tolist()], np.float32)
+    metadata = dict(model.metadata)
+    previous = np.asarray(metadata.get("logit_bias", np.zeros(len(extra))), np.float32)
+    metadata["logit_bias"] = (previous + extra).round(4).tolist()
+    metadata["chain_calibration"] = {
+        # The sites by their spec's name and seed (scenes/calibration_*.toml), not this machine's paths.
+        "sites": [
+            {k: json.loads((site / "truth" / "objects.json").read_text())[k] for k in ("name", "seed")}
+            for site, _ in args.site
+        ],
+        "objective": args.objective,
+        "min_volume_m3": args.min_volume,
+        "shifts": {c: chosen[c] for c in args.classes},
+        "logit_bias_before": previous.round(4).tolist(),
+        "before": table["+0"],
+        "after": final,
+        "trials": table,
+    }
+    proto = with_added_bias(args.model, extra, metadata)
+    with atomic_write(args.out, "wb") as handle:
+        handle.write(proto.SerializeToString())
+    for c in args.classes:
+        b, a = table["+0"][c], final[c]
+        print(f"{c}: shift {chosen[c]:+g}; median |volume error| {b['median_abs_volume_error']} -> "
+              f"{a['median_abs_volume_error']} over {a['objects']} objects; "
+              f"3D IoU {b['label_iou']} -> {a['label_iou']}")  # fmt: skip
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
