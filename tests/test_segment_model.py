@@ -14,7 +14,7 @@ ROOT = Path(__file__).resolve().parents[1]
 DEMO = ROOT / "scenes" / "demo"
 BRIGHTON = brighton_beach()
 CLASSES = load_classes()
-# What the shipped model measures on the demo site (0.579, core/models/segmenter.md) less a margin:
+# What the shipped model measures on the demo site (0.573, core/models/segmenter.md) less a margin:
 # a guard against breaking its preprocessing or calibration. The project's bar is 0.80 and this
 # model does not reach it; scripts/bench_segment.py reports against that bar.
 DEMO_MIOU_FLOOR = 0.55
@@ -39,6 +39,19 @@ def test_shipped_model_meets_the_contract_and_describes_itself(model):
     # Calibrated on the held-out sites, never on the demo site this file judges it on.
     assert len(meta["logit_bias"]) == 6 and "demo" not in meta["calibration"]["sites"]
     assert meta["calibration"]["miou_debris_after"] > meta["calibration"]["miou_debris_before"]
+    # The chain step: fitted on the two survey sites of scenes/calibration_*.toml, not on the case
+    # study or the demo, and its shift lowered the toilets' volume error there.
+    chain = meta["chain_calibration"]
+    assert [s["seed"] for s in chain["sites"]] == [7001, 7002]
+    toilet_before, toilet_after = chain["before"]["portable_toilet"], chain["after"]["portable_toilet"]
+    assert toilet_after["median_abs_volume_error"] < toilet_before["median_abs_volume_error"]
+    shifts = np.array([chain["shifts"].get(c.name, 0.0) for c in CLASSES.classes])
+    assert np.allclose(np.array(meta["logit_bias"]), np.array(chain["logit_bias_before"]) + shifts, atol=1e-4)
+    # ... and the offsets the graph adds are the ones the metadata states.
+    onnx = pytest.importorskip("onnx")
+    graph = onnx.load(str(DEFAULT_MODEL)).graph
+    (added,) = [i for i in graph.initializer if i.name == f"{graph.output[0].name}_class_bias"]
+    np.testing.assert_allclose(onnx.numpy_helper.to_array(added).ravel(), meta["logit_bias"], atol=1e-4)
     assert "synthetic" in meta["training_data"]
 
 
