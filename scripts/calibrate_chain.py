@@ -46,6 +46,7 @@ from tqdm import tqdm
 
 from debris_twin.atomic import atomic_write
 from debris_twin.cli import main as cli
+from debris_twin.errors import DebrisTwinError
 from debris_twin.segment import METADATA_KEY, list_images, load_segmenter
 from debris_twin.tables import load_classes
 
@@ -142,7 +143,10 @@ def main() -> int:
     args = parser.parse_args()
 
     classes = load_classes()
-    model = load_segmenter(args.model, classes)
+    try:
+        model = load_segmenter(args.model, classes)
+    except DebrisTwinError as error:
+        raise SystemExit(str(error)) from None
     by_name = {classes[i].name: i for i in model.class_ids.tolist()}
     unknown = [c for c in args.classes if c not in by_name or by_name[c] == 0]
     if unknown:
