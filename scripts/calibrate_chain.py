@@ -33,7 +33,6 @@ import argparse
 import contextlib
 import io
 import json
-import os
 import shutil
 import sys
 from pathlib import Path
@@ -41,14 +40,16 @@ from pathlib import Path
 import cv2
 import numpy as np
 import onnx
-from onnx import numpy_helper
 from tqdm import tqdm
 
 from debris_twin.atomic import atomic_write
 from debris_twin.cli import main as cli
 from debris_twin.errors import DebrisTwinError
-from debris_twin.segment import METADATA_KEY, list_images, load_segmenter
+from debris_twin.segment import load_segmenter
 from debris_twin.tables import load_classes
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import calibrate_segmenter  # noqa: E402
 
 DEFAULT_SHIFTS = (-1.0, -0.5, 0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
 
@@ -68,10 +69,11 @@ def write_masks(probs_dir: Path, shift: np.ndarray, out_dir: Path) -> None:
         with np.load(npz) as data:
             probs, ids = data["probs"], data["class_ids"]
         log_probs = np.log(np.maximum(probs.astype(np.float32), 1e-8)) + shift[ids][:, None, None]
-        labels = ids[np.argmax(log_probs, axis=0)].astype(np.uint8)
-        tmp = out_dir / f".{npz.stem}.tmp.png"
-        cv2.imwrite(str(tmp), labels)
-        os.replace(tmp, out_dir / f"{npz.stem}.png")
+        ok, encoded = cv2.imencode(".png", ids[np.argmax(log_probs, axis=0)].astype(np.uint8))
+        if not ok:
+            raise SystemExit(f"{out_dir / npz.stem}.png: could not encode the mask")
+        with atomic_write(out_dir / f"{npz.stem}.png", "wb") as handle:
+            handle.write(encoded.tobytes())
 
 
 def trial(site: Path, run: Path, probs: Path, shift: np.ndarray, work: Path) -> dict:
@@ -113,21 +115,10 @@ def pooled(per_site: list[dict], class_name: str, min_volume: float) -> dict:
 
 
 def with_added_bias(model_path: Path, extra: np.ndarray, metadata: dict) -> onnx.ModelProto:
-    """The model with `extra` (per output channel) added to its output offsets, and the given metadata."""
-    proto = onnx.load(str(model_path))
-    output = proto.graph.output[0].name
-    name = f"{output}_class_bias"
-    for k, init in enumerate(proto.graph.initializer):
-        if init.name == name:
-            bias = numpy_helper.to_array(init).astype(np.float32)
-            proto.graph.initializer[k].CopyFrom(numpy_helper.from_array(bias + extra.reshape(bias.shape), name))
-            break
-    else:
-        raise SystemExit(f"{model_path}: no output offsets ({name}); run scripts/calibrate_segmenter.py first")
-    del proto.metadata_props[:]
-    onnx.helper.set_model_props(proto, {METADATA_KEY: json.dumps(metadata)})
-    onnx.checker.check_model(proto)
-    return proto
+    """The model with `extra` (per output channel) added to the offsets of the first calibration step."""
+    if calibrate_segmenter.logit_bias(onnx.load(str(model_path))) is None:
+        raise SystemExit(f"{model_path}: no output offsets; run scripts/calibrate_segmenter.py first")
+    return calibrate_segmenter.with_logit_bias(model_path, extra, metadata)
 
 
 def main() -> int:
@@ -161,8 +152,8 @@ def main() -> int:
     probs_dirs = []
     for site, _ in args.site:
         probs_dir = work / site.name / "probs"
-        if len(list(probs_dir.glob("*.npz"))) < len(list_images(site / "images")):
-            _quiet_cli(["segment", str(site / "images"), "-o", str(probs_dir), "--model", str(args.model), "--probs"])
+        # segment skips the images it has done with this model and options, so a rerun costs little.
+        _quiet_cli(["segment", str(site / "images"), "-o", str(probs_dir), "--model", str(args.model), "--probs"])
         probs_dirs.append(probs_dir)
 
     def shift_vector(values: dict[str, float]) -> np.ndarray:

@@ -51,17 +51,38 @@ def held_out_images(sites: list[Path]) -> list[tuple[Path, Path]]:
     return pairs
 
 
+def _bias_name(proto: onnx.ModelProto) -> str:
+    return f"{proto.graph.output[0].name}_class_bias"
+
+
+def logit_bias(proto: onnx.ModelProto) -> np.ndarray | None:
+    """The per-class offsets the model adds to its logits, or None for a model without them."""
+    for init in proto.graph.initializer:
+        if init.name == _bias_name(proto):
+            return numpy_helper.to_array(init).astype(np.float32).ravel()
+    return None
+
+
 def with_logit_bias(model_path: Path, bias: np.ndarray, metadata: dict) -> onnx.ModelProto:
-    """The model with `logits + bias` as its output, same output name, and the given metadata."""
+    """The model with `logits + bias` as its output, same output name, and the given metadata.
+
+    A model that already adds offsets keeps its one Add node, with `bias` added to its constant.
+    """
     proto = onnx.load(str(model_path))
     graph = proto.graph
     output = graph.output[0].name
-    raw = f"{output}_before_bias"
-    for node in graph.node:
-        node.output[:] = [raw if name == output else name for name in node.output]
-    constant = f"{output}_class_bias"
-    graph.initializer.append(numpy_helper.from_array(bias.astype(np.float32).reshape(1, -1, 1, 1), constant))
-    graph.node.append(helper.make_node("Add", [raw, constant], [output], name="class_prior_correction"))
+    constant = _bias_name(proto)
+    present = logit_bias(proto)
+    if present is None:
+        raw = f"{output}_before_bias"
+        for node in graph.node:
+            node.output[:] = [raw if name == output else name for name in node.output]
+        graph.initializer.append(numpy_helper.from_array(bias.astype(np.float32).reshape(1, -1, 1, 1), constant))
+        graph.node.append(helper.make_node("Add", [raw, constant], [output], name="class_prior_correction"))
+    else:
+        (k,) = [i for i, init in enumerate(graph.initializer) if init.name == constant]
+        total = (present + bias.astype(np.float32).ravel()).reshape(1, -1, 1, 1)
+        graph.initializer[k].CopyFrom(numpy_helper.from_array(total, constant))
     del proto.metadata_props[:]
     helper.set_model_props(proto, {METADATA_KEY: json.dumps(metadata)})
     onnx.checker.check_model(proto)

@@ -213,12 +213,17 @@ def test_logit_offsets_undo_an_inflated_prior():
     assert fair_fitted == pytest.approx(fitted, abs=0.01)
 
 
-def test_calibrated_model_adds_its_offsets_to_the_logits(tmp_path):
+def _script(name):
     from importlib.util import module_from_spec, spec_from_file_location
 
-    spec = spec_from_file_location("calibrate_segmenter", ROOT / "scripts" / "calibrate_segmenter.py")
-    calibrate = module_from_spec(spec)
-    spec.loader.exec_module(calibrate)
+    spec = spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
+    module = module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_calibrated_model_adds_its_offsets_to_the_logits(tmp_path):
+    calibrate = _script("calibrate_segmenter")
     path = _linear_model(tmp_path, metadata={**IDENTITY_META, "input_size": 96})
     bias = np.array([0, 0.4, -0.3, 0, 1.0, -2.0], np.float32)
     proto = calibrate.with_logit_bias(path, bias, {**IDENTITY_META, "input_size": 96, "logit_bias": bias.tolist()})
@@ -228,15 +233,6 @@ def test_calibrated_model_adds_its_offsets_to_the_logits(tmp_path):
     x = np.random.default_rng(0).random((1, 3, 8, 8), np.float32)
     run = lambda m: m.session.run(None, {m.input_name: x})[0]  # noqa: E731
     np.testing.assert_allclose(run(shifted), run(plain) + bias[None, :, None, None], atol=1e-6)
-
-
-def _script(name):
-    from importlib.util import module_from_spec, spec_from_file_location
-
-    spec = spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
-    module = module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def test_chain_calibration_adds_its_shifts_to_the_offsets_already_there(tmp_path):
