@@ -2,9 +2,12 @@
 
 The stages are the stage commands themselves, in order, each reading the files the previous one
 wrote (../shared/docs/contracts.md), so a run can be inspected or continued stage by stage. A stage
-is skipped when run.json says it finished with the same inputs and options; reconstruct and segment
-also resume inside themselves. run.json records options, versions, per-stage times and peak memory
-and the checksums of the input images.
+is skipped when run.json says it finished with the same options and the same input contents, and
+its outputs are still as it left them; a stage that runs makes every later one run too.
+Reconstruct and segment also resume inside themselves. The keys hold no paths and no times, so a
+work folder moved or copied elsewhere (with its images, or a copy of them) resumes where it was.
+run.json records options, versions, per-stage times and peak memory and the checksums of the
+input images.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ import resource
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from . import __version__
@@ -85,6 +89,20 @@ def _or_nan(value: float | None) -> float:
     return float("nan") if value is None else value
 
 
+# What each stage leaves that nothing after it rewrites: a stage whose outputs were changed or removed
+# since (by hand, or by running a stage command alone) runs again.
+OUTPUTS: dict[str, Callable[[Path, Path], list[Path]]] = {
+    "reconstruct": lambda work, masks: [work / "dense" / "fused.ply", work / "sparse"],
+    "segment": lambda work, masks: [masks],
+    "project": lambda work, masks: [work / "labelled.ply"],
+    "measure": lambda work, masks: [work / "measured.ply"],
+    "risk": lambda work, masks: [work / "risk.ply", work / "debris.csv"],
+    "render": lambda work, masks: [work / "renders"],
+    "export": lambda work, masks: [work / "site.laz", work / "objects.geojson"],
+    "report": lambda work, masks: [work / "report.html"],
+}
+
+
 def _checksums(images: list[Path]) -> dict[str, str]:
     return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in images}
 
@@ -93,12 +111,43 @@ def _signature(*parts: object) -> str:
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
-def _stamp(paths: list[Path]) -> list:
-    """Size and modification time of input files: a stage reruns when one of them changes."""
+def _file_digest(path: Path, cache: dict) -> str:
+    """Content digest of a file, reused while its size and modification time stay what they were."""
+    info = path.stat()
+    key = str(path.resolve())
+    known = cache.get(key)
+    if known and known[0] == info.st_size and known[1] == info.st_mtime_ns:
+        return known[2]
+    h = hashlib.blake2b(digest_size=16)
+    with open(path, "rb") as handle:
+        while chunk := handle.read(1 << 22):
+            h.update(chunk)
+    cache[key] = [info.st_size, info.st_mtime_ns, h.hexdigest()]
+    return cache[key][2]
+
+
+def _stamp(paths: list[Path], cache: dict) -> list:
+    """What a stage's inputs hold: names below each input and their contents, not where they are or
+    when they were written, so that a work folder moved or copied elsewhere resumes where it was."""
     out = []
     for path in paths:
-        files = sorted(path.rglob("*")) if path.is_dir() else [path]
-        out.append([(str(f), f.stat().st_size, f.stat().st_mtime_ns) for f in files if f.is_file()])
+        files = sorted(f for f in path.rglob("*") if f.is_file()) if path.is_dir() else [path]
+        out.append([(f.relative_to(path).as_posix() if path.is_dir() else "", _file_digest(f, cache))
+                    for f in files])  # fmt: skip
+    return out
+
+
+def _portable(command: list[str], places: dict[str, Path]) -> list[str]:
+    """The command with each of `places` written as its name: the stage's key must not change when
+    the work folder, the images or the repository move (their contents are in the stamp)."""
+    prefixes = sorted(((str(path), name) for name, path in places.items()), key=lambda p: -len(p[0]))
+    out = []
+    for arg in command:
+        for prefix, name in prefixes:
+            if arg == prefix or arg.startswith(prefix + "/"):
+                arg = name + arg[len(prefix):]
+                break
+        out.append(arg)
     return out
 
 
@@ -132,7 +181,7 @@ def run(args: argparse.Namespace) -> int:
         if value is not None:
             reconstruct += [flag, str(value)]
     stages: list[tuple[str, list[str] | None, list[Path]]] = [
-        ("reconstruct", reconstruct, [args.images]),
+        ("reconstruct", reconstruct, [args.images] + [p for p in (args.geo, args.gcp) if p is not None]),
         ("segment", None if args.truth_labels else ["segment", str(args.images), "-o", str(masks), "--model",
                                                      str(model)], [args.images, model]),  # fmt: skip
         ("project", ["project", str(work / "dense" / "fused.ply"), "--model", str(work / "sparse"), "--labels",
@@ -147,16 +196,26 @@ def run(args: argparse.Namespace) -> int:
         ("report", ["report", str(work)], [work / "debris.csv", work / "renders"]),
     ]
     timings = state.get("timings", {})
+    digests: dict = state.get("input_digests", {})
+    places = {"<workdir>": work, "<images>": args.images, "<model>": model, "<labels>": masks,
+              "<python>": Path(sys.executable), "<repo>": REPO}  # fmt: skip
+    places.update({f"<{name}>": path for name, path in (("geo", args.geo), ("gcp", args.gcp)) if path is not None})
     # Known before any stage runs, so that the report stage can say what labelled the images.
     state["labels"] = "truth" if args.truth_labels else f"network {model.name}"
     for number, (name, command, inputs) in enumerate(stages, start=1):
         if command is None:
             continue
-        existing = [p for p in inputs if p.exists()]
-        signature = _signature(command, _stamp(existing))
-        if done.get(name) == signature:
+        signature = _signature(_portable(command, places), _stamp([p for p in inputs if p.exists()], digests))
+        outputs = OUTPUTS[name](work, masks)
+        record = done.get(name)
+        if (isinstance(record, dict) and record.get("key") == signature and all(p.exists() for p in outputs)
+                and record.get("outputs") == _signature(_stamp(outputs, digests))):  # fmt: skip
             print(f"[{number}/{len(stages)}] {name}: up to date", flush=True)
             continue
+        # Whatever comes after reads what this stage is about to rewrite (and risk rewrites measure's
+        # table), so it runs again even where the new files come out the same.
+        for later, *_ in stages[number - 1 :]:
+            done.pop(later, None)
         print(f"[{number}/{len(stages)}] {name}", flush=True)
         began = time.perf_counter()
         if command[0] == sys.executable:
@@ -168,8 +227,9 @@ def run(args: argparse.Namespace) -> int:
         if code != 0:
             raise DebrisTwinError(f"stage {name} failed (exit {code}); fix it and rerun: finished stages are kept")
         timings[name] = round(time.perf_counter() - began, 2)
-        done[name] = _signature(command, _stamp([p for p in inputs if p.exists()]))
-        state.update(stages=done, timings=timings)
+        done[name] = {"key": _signature(_portable(command, places), _stamp([p for p in inputs if p.exists()], digests)),
+                      "outputs": _signature(_stamp([p for p in outputs if p.exists()], digests))}  # fmt: skip
+        state.update(stages=done, timings=timings, input_digests=digests)
         with atomic_write(state_path, "w") as handle:
             json.dump(state, handle, indent=2)
 
@@ -185,6 +245,7 @@ def run(args: argparse.Namespace) -> int:
         peak_memory_mib=round(_peak_mib(), 1),
         total_s=round(sum(timings.values()), 1),
         input_checksums=_checksums(images),
+        input_digests={k: v for k, v in digests.items() if Path(k).exists()},  # not files since moved away
     )
     with atomic_write(state_path, "w") as handle:
         json.dump(state, handle, indent=2)

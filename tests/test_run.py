@@ -57,6 +57,49 @@ def test_run_records_itself_and_resumes(run_dir, capsys):
     assert capsys.readouterr().out.count("up to date") == 6
 
 
+def test_a_work_folder_copied_elsewhere_resumes(run_dir, tmp_path, capsys):
+    import shutil
+
+    work, _ = run_dir
+    # A plain copy: new paths and new modification times for everything, images and labels too.
+    copy = tmp_path / "elsewhere" / "work"
+    shutil.copytree(work, copy, copy_function=shutil.copyfile, symlinks=True)
+    images = shutil.copytree(DEMO / "images", tmp_path / "images", copy_function=shutil.copyfile)
+    labels = shutil.copytree(DEMO / "truth" / "labels", tmp_path / "labels", copy_function=shutil.copyfile)
+    capsys.readouterr()
+    assert main(["run", str(images), "-o", str(copy), "--truth-labels", str(labels), "--no-render"]) == 0
+    assert capsys.readouterr().out.count("up to date") == 6
+    assert (copy / "debris.csv").read_bytes() == (work / "debris.csv").read_bytes()
+    # A changed input (one label image) runs its stage and every stage after it, not the ones before.
+    import cv2
+
+    first = sorted(labels.glob("*.png"))[0]
+    label = cv2.imread(str(first), cv2.IMREAD_UNCHANGED)
+    label[0, 0] = 0 if label[0, 0] else 1
+    cv2.imwrite(str(first), label)
+    assert main(["run", str(images), "-o", str(copy), "--truth-labels", str(labels), "--no-render"]) == 0
+    out = capsys.readouterr().out
+    assert out.count("up to date") == 1 and "reconstruct: up to date" in out, out
+
+
+def test_stage_keys_follow_contents_not_places(tmp_path):
+    from debris_twin.cli_run import _portable, _stamp
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    for folder in (a, b):
+        (folder / "sub").mkdir(parents=True)
+        (folder / "sub" / "x.png").write_bytes(b"same")
+    cache: dict = {}
+    assert _stamp([a], cache) == _stamp([b], cache) == [[("sub/x.png", cache[str((a / "sub" / "x.png").resolve())][2])]]
+    (b / "sub" / "x.png").write_bytes(b"other")
+    assert _stamp([a], cache) != _stamp([b], cache)
+    (b / "sub" / "y.png").write_bytes(b"same")
+    assert len(_stamp([b], cache)[0]) == 2
+    places = {"<workdir>": a, "<labels>": a / "sub"}
+    assert _portable(["measure", str(a / "labelled.ply"), "-o", str(a), str(a / "sub"), str(a) + "x"], places) == [
+        "measure", "<workdir>/labelled.ply", "-o", "<workdir>", "<labels>", str(a) + "x"]
+
+
 def test_run_exports_read_back(run_dir):
     work, _ = run_dir
     risk = read_ply(work / "risk.ply")
@@ -83,14 +126,15 @@ def test_run_refuses_a_folder_without_images_and_an_unwritable_workdir(tmp_path,
 def test_full_disk_then_interruption_keep_what_was_written_and_resume(run_dir, monkeypatch, capsys):
     # Last in this file: it reruns stages in the shared work folder and leaves it whole again.
     import errno
-    import os
 
     import debris_twin.atomic
     import debris_twin.cli_measure
 
     work, args = run_dir
+    state = json.loads((work / "run.json").read_text())
+    del state["stages"]["measure"]  # as after a change to measure: it and everything after it run again
+    (work / "run.json").write_text(json.dumps(state, indent=2))
     before = {name: (work / name).read_bytes() for name in ("debris.csv", "measured.ply", "run.json")}
-    os.utime(work / "labelled.ply")  # measure and everything after it must run again
 
     def no_space(fd):
         raise OSError(errno.ENOSPC, "No space left on device")
