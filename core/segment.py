@@ -184,6 +184,17 @@ def logits_tiled(model: Segmenter, x: np.ndarray, tile: tuple[int, int], overlap
     return total / np.maximum(norm, 1e-6)
 
 
+def network_input(model: Segmenter, rgb: np.ndarray, size: int | None = None) -> np.ndarray:
+    """The normalised image (3 x h x w float32) the network sees: long side `size` (default: the
+    model's input size), both sides multiples of its stride."""
+    import cv2
+
+    height, width = rgb.shape[:2]
+    h, w = _working_size(height, width, size or model.input_size, model.stride)
+    resized = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA if h < height else cv2.INTER_LINEAR)
+    return _normalise(model, resized)
+
+
 def segment_image(
     model: Segmenter, rgb: np.ndarray, size: int | None = None, tile: int | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -193,9 +204,7 @@ def segment_image(
     height, width = rgb.shape[:2]
     if model.fixed_hw is not None and tile is None and size is None:
         tile = max(model.fixed_hw)
-    h, w = _working_size(height, width, size or model.input_size, model.stride)
-    resized = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA if h < height else cv2.INTER_LINEAR)
-    x = _normalise(model, resized)
+    x = network_input(model, rgb, size)
     if tile is not None:
         tile_hw = model.fixed_hw or (tile, tile)
         logits = logits_tiled(model, x, tile_hw, overlap=max(model.stride, min(tile_hw) // 4))

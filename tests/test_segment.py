@@ -268,3 +268,47 @@ def test_chain_calibration_masks_take_the_shift_in_log_probability(tmp_path):
     read = lambda d: cv2.imread(str(tmp_path / d / "v.png"), cv2.IMREAD_UNCHANGED)  # noqa: E731
     np.testing.assert_array_equal(read("m0"), [[0, 2], [0, 0]])  # the tie at (1, 0) goes to the first channel
     np.testing.assert_array_equal(read("m1"), [[2, 2], [0, 0]])
+
+
+def test_eight_bit_model_labels_as_the_float_one_and_keeps_its_offsets(tmp_path, monkeypatch):
+    quantize, calibrate = _script("quantize_segmenter"), _script("calibrate_segmenter")
+    rng = np.random.default_rng(4)
+    # Two layers: a 3x3 feature conv (quantized) and the colour classifier (the logits, kept in float).
+    features = rng.normal(0, 0.3, (8, 3, 3, 3)).astype(np.float32)
+    features[:3, :, 1, 1] += np.eye(3, dtype=np.float32)  # three channels carry the colour through
+    head = np.zeros((6, 8, 1, 1), np.float32)
+    head[:, :3, 0, 0] = COLOUR_W
+    path = _model(tmp_path / "float.onnx", [(features, np.zeros(8, np.float32)), (head, COLOUR_B)],
+                  metadata={**IDENTITY_META, "input_size": 96})  # fmt: skip
+    offsets = np.array([0, -0.2, 0.1, 0, 0.3, 0], np.float32)
+    meta = {**IDENTITY_META, "input_size": 96, "logit_bias": offsets.tolist()}
+    proto = calibrate.with_logit_bias(path, offsets, meta)
+    for i, node in enumerate(proto.graph.node):
+        node.name = node.name or f"node{i}"
+    onnx.save(proto, tmp_path / "calibrated.onnx")
+    site = tmp_path / "calibration_site"
+    (site / "images").mkdir(parents=True)
+    for k in range(4):
+        noisy = np.clip(_blocks().astype(np.int16) + rng.integers(-40, 40, (64, 96, 3)), 0, 255).astype(np.uint8)
+        cv2.imwrite(str(site / "images" / f"{k}.png"), np.roll(noisy, 7 * k, axis=1)[..., ::-1])
+    out = tmp_path / "int8.onnx"
+    argv = ["quantize_segmenter.py", str(tmp_path / "calibrated.onnx"), "--sites", str(site), "-o", str(out),
+            "--every", "1"]  # fmt: skip
+    monkeypatch.setattr("sys.argv", argv)
+    assert quantize.main() == 0
+    meta = load_segmenter(out, CLASSES).metadata
+    assert meta["quantization"]["calibration_images"] == 4 and meta["quantization"]["label_agreement"] >= 0.99
+    assert meta["logit_bias"] == pytest.approx(offsets.tolist())
+    graph = onnx.load(out).graph
+    # The feature conv now reads 8-bit weights; the logits conv and the offset Add are as they were.
+    assert any(n.op_type == "DequantizeLinear" and n.output[0].startswith("w0") for n in graph.node)
+    assert not any(n.op_type == "DequantizeLinear" and n.output[0].startswith(("w1", "logits")) for n in graph.node)
+    np.testing.assert_allclose(calibrate.logit_bias(onnx.load(out)), offsets)
+    flt, int8 = load_segmenter(tmp_path / "calibrated.onnx", CLASSES), load_segmenter(out, CLASSES)
+    image = np.clip(_blocks().astype(np.int16) + rng.integers(-40, 40, (64, 96, 3)), 0, 255).astype(np.uint8)
+    assert np.mean(segment_image(flt, image)[0] == segment_image(int8, image)[0]) > 0.99
+    # Quantizing twice would stack a second set of ranges on rounded weights.
+    monkeypatch.setattr("sys.argv", [*argv[:1], str(out), *argv[2:5], str(tmp_path / "again.onnx")])
+    with pytest.raises(SystemExit, match="already quantized"):
+        quantize.main()
+    assert not (tmp_path / "again.onnx").exists()
