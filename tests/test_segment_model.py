@@ -14,7 +14,7 @@ ROOT = Path(__file__).resolve().parents[1]
 DEMO = ROOT / "scenes" / "demo"
 BRIGHTON = brighton_beach()
 CLASSES = load_classes()
-# What the shipped model measures on the demo site (0.573, core/models/segmenter.md) less a margin:
+# What the shipped model measures on the demo site (0.574, core/models/segmenter.md) less a margin:
 # a guard against breaking its preprocessing or calibration. The project's bar is 0.80 and this
 # model does not reach it; scripts/bench_segment.py reports against that bar.
 DEMO_MIOU_FLOOR = 0.55
@@ -53,6 +53,11 @@ def test_shipped_model_meets_the_contract_and_describes_itself(model):
     (added,) = [i for i in graph.initializer if i.name == f"{graph.output[0].name}_class_bias"]
     np.testing.assert_allclose(onnx.numpy_helper.to_array(added).ravel(), meta["logit_bias"], atol=1e-4)
     assert "synthetic" in meta["training_data"]
+    # 8 bits, with ranges from held-out sites only, and the logits and offsets left in float.
+    quant = meta["quantization"]
+    assert {s["seed"] for s in quant["sites"]} == {7001, 7002, 5000, 5001, 5002}
+    assert quant["label_agreement"] >= 0.99 and "class_prior_correction" in quant["float_nodes"]
+    assert DEFAULT_MODEL.stat().st_size < 15e6
 
 
 def test_shipped_model_on_the_held_out_demo_site(model):
