@@ -2,7 +2,7 @@
 
 The stages are the stage commands themselves, in order, each reading the files the previous one
 wrote (../shared/docs/contracts.md), so a run can be inspected or continued stage by stage. A stage
-is skipped when run.json says it finished with the same options and the same input contents, and
+is skipped when run.json says it finished with the same options, input contents and code, and
 its outputs are still as it left them; a stage that runs makes every later one run too.
 Reconstruct and segment also resume inside themselves. The keys hold no paths and no times, so a
 work folder moved or copied elsewhere (with its images, or a copy of them) resumes where it was.
@@ -137,6 +137,19 @@ def _stamp(paths: list[Path], cache: dict) -> list:
     return out
 
 
+def _code_digest() -> str:
+    """What the stages' code holds: after an upgrade, a rerun recomputes what the new code would change
+    (reconstruct and segment still skip their own finished steps, keyed by their inputs)."""
+    h = hashlib.sha256()
+    package = Path(__file__).resolve().parent
+    files = [*package.rglob("*.py"), *(package / "data").glob("*.toml")]
+    # The render stage runs the add-on's code through a script of the source tree, where there is one.
+    files += [*(REPO / "addon").rglob("*.py"), *(REPO / "scripts").glob("render_heatmaps.py")]
+    for path in sorted(set(files)):
+        h.update(path.relative_to(REPO).as_posix().encode() + b"\0" + path.read_bytes())
+    return h.hexdigest()[:16]
+
+
 def _portable(command: list[str], places: dict[str, Path]) -> list[str]:
     """The command with each of `places` written as its name: the stage's key must not change when
     the work folder, the images or the repository move (their contents are in the stamp)."""
@@ -200,12 +213,14 @@ def run(args: argparse.Namespace) -> int:
     places = {"<workdir>": work, "<images>": args.images, "<model>": model, "<labels>": masks,
               "<python>": Path(sys.executable), "<repo>": REPO}  # fmt: skip
     places.update({f"<{name}>": path for name, path in (("geo", args.geo), ("gcp", args.gcp)) if path is not None})
+    code_digest = _code_digest()
     # Known before any stage runs, so that the report stage can say what labelled the images.
     state["labels"] = "truth" if args.truth_labels else f"network {model.name}"
     for number, (name, command, inputs) in enumerate(stages, start=1):
         if command is None:
             continue
-        signature = _signature(_portable(command, places), _stamp([p for p in inputs if p.exists()], digests))
+        portable = _portable(command, places)
+        signature = _signature(portable, _stamp([p for p in inputs if p.exists()], digests), code_digest)
         outputs = OUTPUTS[name](work, masks)
         record = done.get(name)
         if (isinstance(record, dict) and record.get("key") == signature and all(p.exists() for p in outputs)
@@ -227,7 +242,7 @@ def run(args: argparse.Namespace) -> int:
         if code != 0:
             raise DebrisTwinError(f"stage {name} failed (exit {code}); fix it and rerun: finished stages are kept")
         timings[name] = round(time.perf_counter() - began, 2)
-        done[name] = {"key": _signature(_portable(command, places), _stamp([p for p in inputs if p.exists()], digests)),
+        done[name] = {"key": _signature(portable, _stamp([p for p in inputs if p.exists()], digests), code_digest),
                       "outputs": _signature(_stamp([p for p in outputs if p.exists()], digests))}  # fmt: skip
         state.update(stages=done, timings=timings, input_digests=digests)
         with atomic_write(state_path, "w") as handle:

@@ -177,3 +177,37 @@ def test_run_passes_the_reconstruction_options_on(tmp_path, monkeypatch):
                         ("--workers", "3")):
         assert reconstruct[reconstruct.index(flag) + 1] == value
     assert [c[0] for c in calls] == ["reconstruct", "project", "measure", "risk", "export", "report"]
+
+
+def test_stages_rerun_on_new_code_and_on_changed_outputs(tmp_path, monkeypatch):
+    import debris_twin.cli as cli
+    import debris_twin.cli_run as cli_run
+
+    work, labels = tmp_path / "w", DEMO / "truth" / "labels"
+    calls = []
+
+    def stage(argv):  # writes what each stage leaves, with contents that say who wrote them
+        calls.append(argv[0])
+        for path in cli_run.OUTPUTS[argv[0]](work, labels):
+            if path.suffix:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                path.write_text(argv[0])
+            else:
+                path.mkdir(parents=True, exist_ok=True)
+        return 0
+
+    monkeypatch.setattr(cli, "main", stage)
+    args = cli.build_parser().parse_args(["run", str(DEMO / "images"), "-o", str(work), "--truth-labels", str(labels),
+                                          "--no-render"])  # fmt: skip
+
+    def rerun():
+        calls.clear()
+        assert args.func(args) == 0
+        return list(calls)
+
+    everything = ["reconstruct", "project", "measure", "risk", "export", "report"]
+    assert rerun() == everything and rerun() == []
+    (work / "site.laz").write_text("edited by hand")  # an output changed since: its stage runs, and the later ones
+    assert rerun() == ["export", "report"]
+    monkeypatch.setattr(cli_run, "_code_digest", lambda: "another version")
+    assert rerun() == everything
