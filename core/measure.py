@@ -12,9 +12,12 @@ Steps, all on a grid of cell size GS in the ground-registered frame:
    ground points within a cell. A stereo cloud scatters a few centimetres, and with only a few points per
    cell a narrower band makes each cell's top its highest point and its ground its lowest: the
    plywood stack of a 16-view test site came out 29 % high that way, 3 % with the wide band.
-   Rods (pipes, girders) keep `top_band_m`: their top is a crest, and a wide band reaches down
-   their sides. A sheet stack's top is flat, so a cell of it whose top stands `stray_rise_m` over
-   its neighbours' median on a band of a few points has a stray point for a top, and takes that
+   Round sections (pipes lying, envelope fill < 1) keep `top_band_m`: their top is a crest, and a
+   wide band reaches down their sides. Girders are rods with a flat top (the flange) and take the
+   wide band: with `top_band_m` the median of a few points near the highest rode on the noise, and
+   the case study's six girders came out 11-35 % high with true labels (now -4 to +14 %).
+   A sheet stack's top is flat, so a cell of it whose top stands `stray_rise_m` over its
+   neighbours' median on a band of a few points has a stray point for a top, and takes that
    median instead.
 3. Footprints: a location belongs to an object of class c when the nearest debris point is of
    class c and nearer than the nearest ground point. For objects with walls (boxes, sheets,
@@ -596,8 +599,9 @@ def measure_cloud(
         of_class = cls == debris.id
         if not of_class.any():
             continue
-        # A rod's top is a crest, not a plane: a band as wide as the noise reaches down its sides.
-        t_band = params.top_band_m if debris.shape == "rod" else wide_band
+        # A round section's top is a crest, not a plane: a band as wide as the noise reaches down its
+        # sides. A girder's top is its flat flange, and the narrow band's median rides on the noise.
+        t_band = params.top_band_m if debris.shape == "rod" and debris.envelope_fill < 1.0 else wide_band
         t_cells, t_top, t_std, t_count = _group_stats(grid.cell[of_class], q[of_class, 2], t_band, True)
         if debris.shape == "sheet":
             t_top = _strays_to_neighbours(grid, t_cells, t_top, t_count, max(params.stray_rise_m, 2 * t_band),

@@ -151,6 +151,20 @@ def test_sparse_noisy_stereo_cloud_keeps_stacks_and_boxes_unbiased():
         assert obj.volume_m3 == pytest.approx(true.envelope_volume, rel=0.06), (obj.class_name, true.envelope_volume)
 
 
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_a_girder_flange_is_a_flat_top_under_noise(seed):
+    # 5 cm of stereo noise: with the rods' narrow band the median of the few points near the highest
+    # rides on the noise, and this girder came out 6-10 % high (seen); its flange is flat like a
+    # stack's top and takes the noise-wide band (seen -1 to +3 %).
+    site = SyntheticSite((-4.0, 4.0, -3.0, 3.0), [GroundPlane(3.0, 40.0)], [
+        SiteObject("ibeam", 1, 0.0, 0.0, 5.0, 0.20, 0.25, yaw_deg=25.0, flange_thickness=0.012,
+                   web_thickness=0.008),
+    ])  # fmt: skip
+    cloud = sample_site(site, spacing=0.04, noise=0.05, seed=seed)
+    (girder,) = measure_cloud(cloud, CLASSES).objects
+    assert girder.volume_m3 == pytest.approx(site.objects[0].envelope_volume, rel=0.05)
+
+
 def _within_plan(obj: SiteObject, n: int, rng: np.random.Generator, inset: float = 0.0):
     """x, y of n points uniform over an object's plan rectangle, `inset` in from its outline."""
     along = rng.uniform(-0.5, 0.5, n) * (obj.length - 2 * inset)
