@@ -55,6 +55,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--mapper", choices=("incremental", "global"), default=None, help="passed to reconstruct")
     p.add_argument("--workers", type=int, default=None, metavar="N",
                    help="passed to reconstruct: processes for the CPU stereo (default: one per core)")  # fmt: skip
+    p.add_argument("--segment-size", type=int, default=None, metavar="PX",
+                   help="passed to segment as --size: the network's long side (default: the model's)")  # fmt: skip
     p.set_defaults(func=run)
     e = subparsers.add_parser(
         "evaluate",
@@ -183,6 +185,8 @@ def run(args: argparse.Namespace) -> int:
     if args.truth_labels is None and not model.is_file():
         raise InputError(f"{model}: no segmentation model (train one with scripts/train_segmenter.py, or pass "
                          "--truth-labels for a synthetic site)")  # fmt: skip
+    if args.segment_size is not None and args.segment_size < 32:
+        raise InputError(f"--segment-size {args.segment_size}: too small (the network needs 32 px or more)")
     if args.truth_labels is not None and not args.truth_labels.is_dir():
         raise InputError(f"{args.truth_labels}: no such folder of label images")
     masks = args.truth_labels or work / "masks"
@@ -193,10 +197,11 @@ def run(args: argparse.Namespace) -> int:
                         ("--workers", args.workers)):  # fmt: skip
         if value is not None:
             reconstruct += [flag, str(value)]
+    segment_size = ["--size", str(args.segment_size)] if args.segment_size is not None else []
     stages: list[tuple[str, list[str] | None, list[Path]]] = [
         ("reconstruct", reconstruct, [args.images] + [p for p in (args.geo, args.gcp) if p is not None]),
         ("segment", None if args.truth_labels else ["segment", str(args.images), "-o", str(masks), "--model",
-                                                     str(model)], [args.images, model]),  # fmt: skip
+                                                     str(model)] + segment_size, [args.images, model]),  # fmt: skip
         ("project", ["project", str(work / "dense" / "fused.ply"), "--model", str(work / "sparse"), "--labels",
                      str(masks), "-o", str(work / "labelled.ply")], [work / "dense" / "fused.ply", masks]),  # fmt: skip
         ("measure", ["measure", str(work / "labelled.ply"), "-o", str(work)], [work / "labelled.ply"]),

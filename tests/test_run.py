@@ -211,3 +211,21 @@ def test_stages_rerun_on_new_code_and_on_changed_outputs(tmp_path, monkeypatch):
     assert rerun() == ["export", "report"]
     monkeypatch.setattr(cli_run, "_code_digest", lambda: "another version")
     assert rerun() == everything
+
+
+def test_run_passes_the_segment_size_on_and_checks_it_first(tmp_path, monkeypatch):
+    import debris_twin.cli as cli
+    from debris_twin.errors import InputError
+
+    calls = []
+    monkeypatch.setattr(cli, "main", lambda argv: calls.append(list(argv)) or 0)
+    parse = cli.build_parser().parse_args
+    args = parse(["run", str(DEMO / "images"), "-o", str(tmp_path / "w"), "--no-render", "--segment-size", "1280"])
+    assert args.func(args) == 0
+    (segment,) = [c for c in calls if c[0] == "segment"]
+    assert segment[segment.index("--size") + 1] == "1280"
+    calls.clear()
+    args = parse(["run", str(DEMO / "images"), "-o", str(tmp_path / "v"), "--no-render", "--segment-size", "8"])
+    with pytest.raises(InputError, match="--segment-size 8"):
+        args.func(args)
+    assert calls == []  # refused before the reconstruction, not after it
