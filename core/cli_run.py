@@ -224,8 +224,8 @@ def run(args: argparse.Namespace) -> int:
     for number, (name, command, inputs) in enumerate(stages, start=1):
         if command is None:
             continue
-        portable = _portable(command, places)
-        signature = _signature(portable, _stamp([p for p in inputs if p.exists()], digests), code_digest)
+        signature = _signature(_portable(command, places), _stamp([p for p in inputs if p.exists()], digests),
+                               code_digest)
         outputs = OUTPUTS[name](work, masks)
         record = done.get(name)
         if (isinstance(record, dict) and record.get("key") == signature and all(p.exists() for p in outputs)
@@ -247,8 +247,8 @@ def run(args: argparse.Namespace) -> int:
         if code != 0:
             raise DebrisTwinError(f"stage {name} failed (exit {code}); fix it and rerun: finished stages are kept")
         timings[name] = round(time.perf_counter() - began, 2)
-        done[name] = {"key": _signature(portable, _stamp([p for p in inputs if p.exists()], digests), code_digest),
-                      "outputs": _signature(_stamp([p for p in outputs if p.exists()], digests))}  # fmt: skip
+        # The key as checked before the stage ran: a stage does not write its own inputs.
+        done[name] = {"key": signature, "outputs": _signature(_stamp([p for p in outputs if p.exists()], digests))}
         state.update(stages=done, timings=timings, input_digests=digests)
         with atomic_write(state_path, "w") as handle:
             json.dump(state, handle, indent=2)

@@ -28,7 +28,15 @@ import onnx
 from onnx import helper
 from tqdm import tqdm
 
-from debris_twin.segment import METADATA_KEY, list_images, load_segmenter, network_input, read_rgb, segment_image
+from debris_twin.segment import (
+    METADATA_KEY,
+    Segmenter,
+    list_images,
+    load_segmenter,
+    network_input,
+    read_rgb,
+    segment_image,
+)
 from debris_twin.tables import load_classes
 
 OFFSET_NODE = "class_prior_correction"
@@ -57,8 +65,9 @@ def float_nodes(proto: onnx.ModelProto) -> list[str]:
     return keep
 
 
-def quantize(float_path: Path, images: list[Path], out: Path) -> dict:
-    """Write the 8-bit model to `out`; returns what the metadata records of it."""
+def quantize(float_path: Path, model: Segmenter, images: list[Path], out: Path) -> dict:
+    """Write the 8-bit model of `float_path` (loaded as `model`) to `out`; returns what the metadata
+    records of it."""
     from onnxruntime.quantization import (
         CalibrationDataReader,
         CalibrationMethod,
@@ -68,7 +77,6 @@ def quantize(float_path: Path, images: list[Path], out: Path) -> dict:
     )
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
-    model = load_segmenter(float_path, load_classes())
     keep = float_nodes(onnx.load(str(float_path)))
 
     class Reader(CalibrationDataReader):
@@ -91,10 +99,9 @@ def quantize(float_path: Path, images: list[Path], out: Path) -> dict:
             "float_model_sha256": hashlib.sha256(float_path.read_bytes()).hexdigest()}  # fmt: skip
 
 
-def agreement(float_path: Path, int8_path: Path, images: list[Path]) -> float:
-    """Share of pixels the two models give the same class."""
-    classes = load_classes()
-    a, b = load_segmenter(float_path, classes), load_segmenter(int8_path, classes)
+def agreement(a: Segmenter, int8_path: Path, images: list[Path]) -> float:
+    """Share of pixels on which the float model `a` and the 8-bit one give the same class."""
+    b = load_segmenter(int8_path, load_classes())
     same = total = 0
     for path in tqdm(images, desc="agreement", unit="image"):
         rgb = read_rgb(path)
@@ -115,13 +122,14 @@ def main() -> int:
     if args.every < 1:
         raise SystemExit("--every must be 1 or more")
     images = calibration_images(args.sites, args.every)
-    metadata = dict(load_segmenter(args.model, load_classes()).metadata)
+    model = load_segmenter(args.model, load_classes())
+    metadata = dict(model.metadata)
     if "quantization" in metadata:
         raise SystemExit(f"{args.model}: already quantized; give the float model")
     tmp = args.out.with_name(args.out.name + ".tmp")
     try:
-        record = quantize(args.model, images, tmp)
-        share = agreement(args.model, tmp, images)
+        record = quantize(args.model, model, images, tmp)
+        share = agreement(model, tmp, images)
         if share < args.min_agreement:
             raise SystemExit(f"{args.out}: not written: the 8-bit model agrees with the float one on "
                              f"{100 * share:.2f} % of the calibration pixels, under {100 * args.min_agreement:g} %")
