@@ -373,6 +373,24 @@ def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True) -> Simila
     return Similarity(scale, R, md - scale * R @ ms)
 
 
+def scale_sigma(dst: np.ndarray, residuals: np.ndarray) -> float | None:
+    """Relative standard deviation of a fitted similarity's scale (0.01: 1 %), from its residuals.
+
+    With the positions' noise isotropic, sigma per axis, and the model side exact, least squares
+    gives var(s) / s^2 = sigma^2 / sum |dst_i - mean|^2; sigma comes from the residuals with the
+    7 parameters of the similarity taken off the 3 N degrees of freedom. Volumes scale with s^3, so
+    their share of this error is three times it. None when there are too few positions to tell.
+    """
+    dst = np.asarray(dst, np.float64)
+    r = np.asarray(residuals, np.float64)
+    dof = 3 * len(dst) - 7
+    spread = float(((dst - dst.mean(axis=0)) ** 2).sum())
+    if dof <= 0 or spread <= 0:
+        return None
+    sigma = np.sqrt(float((r * r).sum()) / dof)
+    return float(sigma / np.sqrt(spread))
+
+
 def _planarity(points: np.ndarray) -> np.ndarray:
     """Singular values of the centred points, largest first."""
     return np.linalg.svd(points - points.mean(axis=0), compute_uv=False)

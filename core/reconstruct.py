@@ -53,6 +53,7 @@ from .georef import (
     ransac_similarity,
     read_gcp_file,
     read_geo_txt,
+    scale_sigma,
     triangulate_rays,
     umeyama,
 )
@@ -466,8 +467,13 @@ def _gcp_alignment(rec, observations: list[GcpObservation], threshold: float) ->
                    for n, r, i in zip(names, res, inliers, strict=True)},  # fmt: skip
         "skipped_points": skipped,
         "rms_m": round(float(np.sqrt(np.mean(res[inliers] ** 2))), 4),
+        "scale_sigma": _rounded(scale_sigma(enu[inliers], res[inliers])),
     }
     return sim, frame, info
+
+
+def _rounded(value: float | None, digits: int = 5) -> float | None:
+    return None if value is None else round(value, digits)
 
 
 def _nadir_fix(C: np.ndarray, enu: np.ndarray, view_dirs: np.ndarray) -> Similarity:
@@ -536,6 +542,7 @@ def _georeference(sfm: Path, out: Path, images: dict[str, ImageInfo], geo_positi
                     "inliers": int(inliers.sum()),
                     "rms_m": round(float(np.sqrt(np.mean(res[inliers] ** 2))), 4),
                     "max_m": round(float(res[inliers].max()), 4),
+                    "scale_sigma": _rounded(scale_sigma(enu[inliers], res[inliers])),
                     "residuals_m": {n: round(float(r), 4) for n, r in zip(names, res, strict=True)},
                     "gps_outliers": rejected_gps,
                 }

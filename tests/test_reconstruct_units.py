@@ -21,7 +21,9 @@ from debris_twin.georef import (
     ransac_similarity,
     read_gcp_file,
     read_geo_txt,
+    scale_sigma,
     triangulate_rays,
+    umeyama,
     utm_from_geodetic,
 )
 from debris_twin.images import ImageInfo, read_image_info
@@ -108,6 +110,23 @@ def test_ransac_similarity_ignores_bad_gps():
     with pytest.raises(InputError, match="collinear"):
         line = np.outer(np.arange(6.0), [1.0, 2.0, 0.5])
         ransac_similarity(line, line * 2, threshold=1.0)
+
+
+def test_scale_sigma_predicts_the_spread_of_fitted_scales():
+    # A survey's GPS: 30 camera positions over a 30 x 20 m block, 0.5 m of noise per axis.
+    rng = np.random.default_rng(5)
+    truth = _random_similarity(rng)
+    src = np.column_stack([rng.uniform(-15, 15, 30), rng.uniform(-10, 10, 30), rng.uniform(-1, 1, 30)]) / truth.scale
+    fitted, predicted = [], []
+    for _ in range(400):
+        dst = truth.apply(src) + rng.normal(scale=0.5, size=src.shape)
+        sim = umeyama(src, dst)
+        fitted.append(sim.scale / truth.scale)
+        predicted.append(scale_sigma(dst, np.linalg.norm(sim.apply(src) - dst, axis=1)))
+    spread = np.std(fitted)
+    assert 0.006 < spread < 0.012  # about 0.5 m / sqrt(30 * 108 m^2): the bound the README quotes for the demo
+    assert np.median(predicted) == pytest.approx(spread, rel=0.15)
+    assert scale_sigma(src[:2], np.zeros(2)) is None  # 6 coordinates cannot fix 7 parameters
 
 
 def test_triangulate_rays():
