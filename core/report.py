@@ -125,6 +125,62 @@ def _labels_text(workdir: Path, run_info: dict, classes: ClassTable) -> str:
             "list before relying on it.")  # fmt: skip
 
 
+def _survey_items(workdir: Path) -> list[str]:
+    """How good the survey behind the twin is: photos used, ground sample, placement and scale, and the
+    ground each network pixel covered against what its volume calibration assumed. Plain-language <li>s."""
+    items = []
+    recon_path = workdir / "reconstruction.json"
+    recon = json.loads(recon_path.read_text()) if recon_path.is_file() else {}
+    georef = recon.get("georef") or {}
+    registered, rejected = recon.get("registered") or [], recon.get("rejected") or {}
+    if registered:
+        text = f"Photos: {len(registered)} of {len(registered) + len(rejected)} used."
+        if rejected:
+            listed = list(rejected.items())[:5]
+            shown = "; ".join(f"{html.escape(str(n))} ({html.escape(str(why))})" for n, why in listed)
+            text += f" Left out: {shown}{' ...' if len(rejected) > 5 else ''}."
+        items.append(text)
+    gsd = georef.get("gsd") or {}
+    per_pixel, image_size = gsd.get("per_pixel"), gsd.get("image_size")
+    if per_pixel and not georef.get("unscaled"):
+        items.append(f"Ground sample: {100 * per_pixel:.1f} cm per photo pixel ({image_size} px photos).")
+    source, rms = georef.get("source"), georef.get("rms_m")
+    if source in ("exif", "geo.txt") and rms is not None:
+        items.append(f"Placed by the drone's GPS ({georef.get('inliers', '?')} photos), which agrees with the "
+                     f"reconstruction within {rms:.2f} m RMS: positions are good to about that, not to survey "
+                     "grade.")  # fmt: skip
+    elif source == "gcp" and rms is not None:
+        items.append(f"Placed by {len(georef.get('points') or {})} ground control points, fitting within {rms:.3f} m "
+                     "RMS.")  # fmt: skip
+    elif source == "scale_from":
+        items.append("Scaled from the one distance given (--scale-from): no geographic position; its accuracy is "
+                     "that of the distance.")  # fmt: skip
+    sigma = georef.get("scale_sigma")
+    if sigma:
+        items.append(f"Scale: &plusmn; {100 * sigma:.1f} % (one standard deviation, from the fit above), so every "
+                     f"volume, mass and energy carries a further &plusmn; {300 * sigma:.1f} % that moves them all "
+                     "together; it does not change the order of the list.")  # fmt: skip
+    segment_path = workdir / "masks" / "segment.json"
+    segment = json.loads(segment_path.read_text()) if segment_path.is_file() else {}
+    long_side, calibrated = segment.get("network_long_side"), segment.get("calibrated_network_pixel_m")
+    if per_pixel and image_size and long_side and not georef.get("unscaled"):
+        network_pixel = per_pixel * image_size / long_side
+        text = (f"The segmentation network saw the photos at {long_side} px, {100 * network_pixel:.1f} cm of "
+                "ground per network pixel")
+        if calibrated:
+            ratio = network_pixel / calibrated
+            if 0.8 <= ratio <= 1.25:
+                text += f", close to the {100 * calibrated:.1f} cm its volume calibration was fitted at."
+            else:
+                text += (f". <b>Its volume calibration was fitted at {100 * calibrated:.1f} cm</b>: outlines of "
+                         f"toilets and stacks may come out {'wider' if ratio < 1 else 'narrower'} than they were "
+                         "there, and their volumes with them (the model card has the figures).")  # fmt: skip
+        else:
+            text += "."
+        items.append(text)
+    return items
+
+
 def write_report(workdir: str | os.PathLike[str], out: str | os.PathLike[str] | None = None,
                  classes: ClassTable | None = None) -> Path:  # fmt: skip
     """Write WORKDIR/report.html (or `out`) from a work dir that has been through measure and risk."""
@@ -223,6 +279,9 @@ def write_report(workdir: str | os.PathLike[str], out: str | os.PathLike[str] | 
                  "buildings or under trees is missed. Objects of one class that touch are counted as one.</li>"
                  "<li>Flight speeds assume nothing holds the object but its weight; ties and ballast raise them.</li>"
                  "</ul>")  # fmt: skip
+    survey = _survey_items(workdir)
+    if survey:
+        parts.append("<h2>How good the survey is</h2><ul>" + "".join(f"<li>{item}</li>" for item in survey) + "</ul>")
     parts.append("<h2>Provenance</h2><table>")
     provenance = {"work dir": str(workdir), "ground slope (deg)": meta.get("ground_slope_deg"), "objects": len(rows)}
     provenance.update({k: v for k, v in run_info.items() if not isinstance(v, (dict, list))})

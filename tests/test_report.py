@@ -48,3 +48,32 @@ def test_report_says_what_labelled_the_photos_and_how_well(tmp_path):
     (out / "run.json").write_text(json.dumps({"labels": "truth"}))
     assert main(["report", str(out)]) == 0
     assert "true masks, not the network" in (out / "report.html").read_text()
+
+
+def test_report_says_how_good_the_survey_is(tmp_path):
+    import json
+
+    shutil.copy(ROOT / "scenes" / "demo_labelled.ply", tmp_path / "c.ply")
+    out = tmp_path / "out"
+    assert main(["measure", str(tmp_path / "c.ply"), "-o", str(out)]) == 0
+    assert main(["risk", str(out)]) == 0
+    georef = {"source": "exif", "inliers": 30, "rms_m": 0.9066, "scale_sigma": 0.0093,
+              "gsd": {"per_pixel": 0.0304, "image_size": 800}}  # fmt: skip
+    recon = {"registered": [f"{k:04d}.jpg" for k in range(29)], "rejected": {"0029.jpg": "only 12 features"},
+             "georef": georef}  # fmt: skip
+    (out / "reconstruction.json").write_text(json.dumps(recon))
+    (out / "masks").mkdir()
+    segment = {"network_long_side": 1024, "calibrated_network_pixel_m": 0.0377}
+    (out / "masks" / "segment.json").write_text(json.dumps(segment))
+    assert main(["report", str(out)]) == 0
+    survey = (out / "report.html").read_text().split("How good the survey is")[1].split("</ul>")[0]
+    assert "29 of 30 used. Left out: 0029.jpg (only 12 features)" in survey
+    assert "3.0 cm per photo pixel" in survey and "within 0.91 m RMS" in survey
+    assert "&plusmn; 0.9 %" in survey and "further &plusmn; 2.8 %" in survey  # volumes go with the scale cubed
+    # 3.04 cm x 800 / 1024 = 2.4 cm per network pixel, finer than the 3.8 cm of the calibration.
+    assert "2.4 cm of ground per network pixel" in survey and "fitted at 3.8 cm</b>" in survey
+    assert "come out wider" in survey
+    segment["network_long_side"] = 640  # 3.8 cm: as calibrated
+    (out / "masks" / "segment.json").write_text(json.dumps(segment))
+    assert main(["report", str(out)]) == 0
+    assert "close to the 3.8 cm its volume calibration" in (out / "report.html").read_text()
