@@ -55,8 +55,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--mapper", choices=("incremental", "global"), default=None, help="passed to reconstruct")
     p.add_argument("--workers", type=int, default=None, metavar="N",
                    help="passed to reconstruct: processes for the CPU stereo (default: one per core)")  # fmt: skip
-    p.add_argument("--segment-size", type=int, default=None, metavar="PX",
-                   help="passed to segment as --size: the network's long side (default: the model's)")  # fmt: skip
+    p.add_argument("--segment-size", type=_segment_size, default="auto", metavar="PX|auto|model",
+                   help="the network's long side, passed to segment as --size; auto (default): the one at which "
+                   "a network pixel covers the ground the model's volume calibration was fitted at, from the "
+                   "reconstruction's ground sample; model: the model's own input size")  # fmt: skip
     p.set_defaults(func=run)
     e = subparsers.add_parser(
         "evaluate",
@@ -172,6 +174,26 @@ def _peak_mib() -> float:
     return max(own, children) / 1024
 
 
+def _segment_size(text: str) -> int | str:
+    if text in ("auto", "model"):
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of pixels, auto or model") from None
+
+
+def _ground_sample(work: Path) -> float | None:
+    """The reconstruction's ground per photo pixel (m), None when it has none or is not metric."""
+    path = work / "reconstruction.json"
+    try:
+        georef = json.loads(path.read_text()).get("georef") or {}
+    except (OSError, ValueError):
+        return None
+    per_pixel = (georef.get("gsd") or {}).get("per_pixel")
+    return float(per_pixel) if per_pixel and not georef.get("unscaled") else None
+
+
 def run(args: argparse.Namespace) -> int:
     from .cli import main as stage_main
 
@@ -185,7 +207,7 @@ def run(args: argparse.Namespace) -> int:
     if args.truth_labels is None and not model.is_file():
         raise InputError(f"{model}: no segmentation model (train one with scripts/train_segmenter.py, or pass "
                          "--truth-labels for a synthetic site)")  # fmt: skip
-    if args.segment_size is not None and args.segment_size < 32:
+    if isinstance(args.segment_size, int) and args.segment_size < 32:
         raise InputError(f"--segment-size {args.segment_size}: too small (the network needs 32 px or more)")
     if args.truth_labels is not None and not args.truth_labels.is_dir():
         raise InputError(f"{args.truth_labels}: no such folder of label images")
@@ -197,7 +219,7 @@ def run(args: argparse.Namespace) -> int:
                         ("--workers", args.workers)):  # fmt: skip
         if value is not None:
             reconstruct += [flag, str(value)]
-    segment_size = ["--size", str(args.segment_size)] if args.segment_size is not None else []
+    segment_size = ["--size", str(args.segment_size)] if isinstance(args.segment_size, int) else []
     stages: list[tuple[str, list[str] | None, list[Path]]] = [
         ("reconstruct", reconstruct, [args.images] + [p for p in (args.geo, args.gcp) if p is not None]),
         ("segment", None if args.truth_labels else ["segment", str(args.images), "-o", str(masks), "--model",
@@ -224,6 +246,11 @@ def run(args: argparse.Namespace) -> int:
     for number, (name, command, inputs) in enumerate(stages, start=1):
         if command is None:
             continue
+        if name == "segment" and args.segment_size == "auto":
+            # Known only once the reconstruction has run; the key holds the value, so a rerun of
+            # reconstruct that leaves the ground sample alone does not segment again.
+            ground = _ground_sample(work)
+            command = command + (["--ground-sample", f"{ground:.5f}"] if ground else [])
         signature = _signature(_portable(command, places), _stamp([p for p in inputs if p.exists()], digests),
                                code_digest)
         outputs = OUTPUTS[name](work, masks)

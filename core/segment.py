@@ -253,6 +253,29 @@ def read_rgb(path: Path) -> np.ndarray | None:
     return cv2.cvtColor(data, cv2.COLOR_BGR2RGB)
 
 
+def calibrated_network_pixel(model: Segmenter) -> float | None:
+    """Ground (m) one network pixel covered on the sites the model's volume calibration was fitted on."""
+    value = (model.metadata.get("chain_calibration") or {}).get("network_pixel_m")
+    return float(value) if value else None
+
+
+def long_side_for_ground(model: Segmenter, ground_sample_m: float, long_side_px: int) -> int | None:
+    """The network long side at which a photo of `long_side_px` px, `ground_sample_m` of ground per
+    pixel, is seen at the ground per network pixel the model's volume calibration was fitted at.
+
+    The calibration widens or narrows outlines at that scale; at another one (finer pixels give the
+    edges more network pixels) the volumes drift, as the model card measures. None when the model
+    states no calibrated scale. Kept within half to twice the model's input size: beyond, the
+    network works outside what it was trained at.
+    """
+    target = calibrated_network_pixel(model)
+    if target is None or not ground_sample_m or ground_sample_m <= 0:
+        return None
+    side = long_side_px * ground_sample_m / target
+    side = min(max(side, model.input_size / 2), 2 * model.input_size)
+    return max(model.stride, int(round(side / model.stride)) * model.stride)
+
+
 def segment_folder(
     images_dir: Path,
     out_dir: Path,
@@ -260,14 +283,25 @@ def segment_folder(
     probs: bool = False,
     size: int | None = None,
     tile: int | None = None,
+    ground_sample: float | None = None,
 ) -> dict:
-    """Segment every image; skip those already done with the same model and options (resume)."""
+    """Segment every image; skip those already done with the same model and options (resume).
+
+    `size` fixes the network's long side; without it, `ground_sample` (m per photo pixel) picks it
+    per image from the model's calibrated scale (`long_side_for_ground`), else the model's input size.
+    """
     import cv2
     from tqdm import tqdm
 
     images = list_images(images_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     run_key = {"model_sha256": model.sha256, "size": size, "tile": tile, "probs": probs}
+    if ground_sample is not None and size is None:
+        run_key["ground_sample_m"] = ground_sample
+        if calibrated_network_pixel(model) is None:
+            print(f"debris-twin segment: warning: {model.path.name} states no calibrated ground per network pixel; "
+                  f"--ground-sample is ignored and it runs at its input size ({model.input_size} px)",
+                  file=sys.stderr)  # fmt: skip
     state_path = out_dir / "segment.json"
     previous = {}
     if state_path.is_file():
@@ -277,6 +311,7 @@ def segment_folder(
             previous = {}
     resumable = previous.get("run") == run_key
     skipped_bad, done, reused = [], 0, 0
+    sides: dict[int, int] = {}
     for path in tqdm(images, desc="segment", unit="img", disable=None):
         mask_path = out_dir / f"{path.stem}.png"
         probs_path = out_dir / f"{path.stem}.npz"
@@ -287,7 +322,12 @@ def segment_folder(
         if rgb is None:
             skipped_bad.append(path.name)
             continue
-        labels, p = segment_image(model, rgb, size, tile)
+        side = size
+        if side is None and ground_sample is not None:
+            side = long_side_for_ground(model, ground_sample, max(rgb.shape[:2]))
+        shown = side or model.input_size
+        sides[shown] = sides.get(shown, 0) + 1
+        labels, p = segment_image(model, rgb, side, tile)
         ok, encoded = cv2.imencode(".png", labels)
         if not ok:
             raise InputError(f"{mask_path}: could not encode the mask")
@@ -302,6 +342,10 @@ def segment_folder(
         "model": str(model.path),
         "model_version": model.metadata.get("version"),
         "model_accuracy": stated_accuracy(model.metadata),
+        # The long side most images ran at (a resumed run keeps the first run's figure).
+        "network_long_side": max(sides, key=sides.get) if sides else previous.get("network_long_side"),
+        "ground_sample_m": ground_sample,
+        "calibrated_network_pixel_m": calibrated_network_pixel(model),
         "images": len(images),
         "segmented": done,
         "reused": reused,

@@ -114,6 +114,17 @@ def pooled(per_site: list[dict], class_name: str, min_volume: float) -> dict:
     }
 
 
+def network_pixel_m(sites: list[tuple[Path, Path]], long_side: int) -> float | None:
+    """Mean over the sites of ground sample distance x image size / network long side (m)."""
+    values = []
+    for _, run in sites:
+        path = run / "reconstruction.json"
+        gsd = json.loads(path.read_text()).get("georef", {}).get("gsd", {}) if path.is_file() else {}
+        if gsd.get("per_pixel") and gsd.get("image_size"):
+            values.append(gsd["per_pixel"] * gsd["image_size"] / long_side)
+    return round(float(np.mean(values)), 4) if values else None
+
+
 def with_added_bias(model_path: Path, extra: np.ndarray, metadata: dict) -> onnx.ModelProto:
     """The model with `extra` (per output channel) added to the offsets of the first calibration step."""
     if calibrate_segmenter.logit_bias(onnx.load(str(model_path))) is None:
@@ -195,6 +206,8 @@ def main() -> int:
             {k: json.loads((site / "truth" / "objects.json").read_text())[k] for k in ("name", "seed")}
             for site, _ in args.site
         ],
+        # The ground one network pixel covers on these sites' photos: the fit holds near it (see the card).
+        "network_pixel_m": network_pixel_m(args.site, model.input_size),
         "objective": args.objective,
         "min_volume_m3": args.min_volume,
         "shifts": {c: chosen[c] for c in args.classes},

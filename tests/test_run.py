@@ -229,3 +229,35 @@ def test_run_passes_the_segment_size_on_and_checks_it_first(tmp_path, monkeypatc
     with pytest.raises(InputError, match="--segment-size 8"):
         args.func(args)
     assert calls == []  # refused before the reconstruction, not after it
+
+
+def test_run_segments_at_the_scale_of_the_models_calibration_by_default(tmp_path, monkeypatch):
+    import debris_twin.cli as cli
+
+    calls = []
+    unscaled = {"value": False}
+
+    def stage(argv):
+        calls.append(list(argv))
+        if argv[0] == "reconstruct":  # what the reconstruction leaves for the stages after it
+            georef = {"unscaled": unscaled["value"], "gsd": {"per_pixel": 0.0304445, "image_size": 800}}
+            (Path(argv[argv.index("-o") + 1]) / "reconstruction.json").write_text(json.dumps({"georef": georef}))
+        return 0
+
+    monkeypatch.setattr(cli, "main", stage)
+    parse = cli.build_parser().parse_args
+
+    def segment_call(*extra):
+        calls.clear()
+        work = tmp_path / f"w{len(list(tmp_path.iterdir()))}"
+        args = parse(["run", str(DEMO / "images"), "-o", str(work), "--no-render", *extra])
+        assert args.func(args) == 0
+        (segment,) = [c for c in calls if c[0] == "segment"]
+        return segment
+
+    segment = segment_call()
+    assert segment[segment.index("--ground-sample") + 1] == "0.03044" and "--size" not in segment
+    segment = segment_call("--segment-size", "model")
+    assert "--ground-sample" not in segment and "--size" not in segment
+    unscaled["value"] = True  # no metric ground sample: the model's own size
+    assert "--ground-sample" not in segment_call()

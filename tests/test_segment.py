@@ -12,7 +12,14 @@ from onnx import TensorProto, helper, numpy_helper  # noqa: E402
 
 from debris_twin.cli import main  # noqa: E402
 from debris_twin.errors import InputError  # noqa: E402
-from debris_twin.segment import fit_logit_bias, iou_per_class, load_segmenter, segment_image  # noqa: E402
+from debris_twin.segment import (  # noqa: E402
+    fit_logit_bias,
+    iou_per_class,
+    load_segmenter,
+    long_side_for_ground,
+    segment_folder,
+    segment_image,
+)
 from debris_twin.tables import load_classes  # noqa: E402
 
 CLASSES = load_classes()
@@ -170,6 +177,31 @@ def test_cli_writes_masks_and_probabilities_and_resumes(tmp_path, capsys):
     assert main(args) == 0
     assert "reused 3" in capsys.readouterr().out
     assert (tmp_path / "masks" / "0000.png").stat().st_mtime_ns == before
+    # What the report needs to say how fine the network saw the ground: the long side it ran at, and the
+    # ground per network pixel its volume calibration assumed (this model states none).
+    summary = json.loads((tmp_path / "masks" / "segment.json").read_text())
+    assert summary["network_long_side"] == 96 and summary["calibrated_network_pixel_m"] is None
+
+
+def test_ground_sample_sets_the_scale_the_volume_calibration_was_fitted_at(tmp_path, capsys):
+    images = tmp_path / "images"
+    images.mkdir()
+    cv2.imwrite(str(images / "0000.png"), cv2.cvtColor(_blocks(), cv2.COLOR_RGB2BGR))
+    meta = {**IDENTITY_META, "input_size": 96, "chain_calibration": {"network_pixel_m": 0.02}}
+    model = load_segmenter(_model(tmp_path / "cal.onnx", [(COLOUR_W[:, :, None, None], COLOUR_B)], metadata=meta),
+                           CLASSES)  # fmt: skip
+    # 96 px photos at 1 cm a pixel: 48 px give 2 cm a network pixel; 3 cm photos would need 144 px.
+    assert long_side_for_ground(model, 0.01, 96) == 48 and long_side_for_ground(model, 0.03, 96) == 144
+    assert long_side_for_ground(model, 0.2, 96) == 192  # at most twice the input size it was trained at
+    plain = load_segmenter(_linear_model(tmp_path, metadata={**IDENTITY_META, "input_size": 96}), CLASSES)
+    assert long_side_for_ground(plain, 0.01, 96) is None
+    summary = segment_folder(images, tmp_path / "m", model, ground_sample=0.03)
+    assert summary["network_long_side"] == 144 and summary["calibrated_network_pixel_m"] == 0.02
+    assert segment_folder(images, tmp_path / "m", model, ground_sample=0.03)["reused"] == 1
+    assert segment_folder(images, tmp_path / "m", model, ground_sample=0.01)["segmented"] == 1  # a new scale
+    assert segment_folder(images, tmp_path / "m", model, size=80, ground_sample=0.01)["network_long_side"] == 80
+    summary = segment_folder(images, tmp_path / "p", plain, ground_sample=0.03)
+    assert summary["network_long_side"] == 96 and "states no calibrated ground" in capsys.readouterr().err
 
 
 def test_cli_bad_input(tmp_path, capsys):
@@ -252,6 +284,19 @@ def test_chain_calibration_adds_its_shifts_to_the_offsets_already_there(tmp_path
     np.testing.assert_allclose(run(shifted), run(plain) + (first + shift)[None, :, None, None], atol=1e-6)
     with pytest.raises(SystemExit, match="no output offsets"):
         chain.with_added_bias(path, shift, IDENTITY_META)
+
+
+def test_chain_calibration_records_the_ground_a_network_pixel_covered(tmp_path):
+    chain = _script("calibrate_chain")
+    runs = []
+    for name, per_pixel in (("a", 0.024), ("b", 0.022)):
+        (tmp_path / name).mkdir()
+        georef = {"gsd": {"per_pixel": per_pixel, "image_size": 1600}}
+        (tmp_path / name / "reconstruction.json").write_text(json.dumps({"georef": georef}))
+        runs.append((tmp_path, tmp_path / name))
+    # 2.3 cm photo pixels at 1600 px, seen at 1024 px: 3.6 cm of ground per network pixel.
+    assert chain.network_pixel_m(runs, 1024) == pytest.approx(0.0359, abs=1e-4)
+    assert chain.network_pixel_m([(tmp_path, tmp_path / "none")], 1024) is None
 
 
 def test_chain_calibration_masks_take_the_shift_in_log_probability(tmp_path):
