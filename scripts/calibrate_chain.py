@@ -2,7 +2,7 @@
 
     python scripts/calibrate_chain.py MODEL.onnx --site SITEDIR RUNDIR [--site ...] -o OUT.onnx
         [--classes portable_toilet plywood] [--shifts -1 -0.5 0 0.5 1 1.5 2 2.5 3]
-        [--objective volume|iou] [--min-volume 0.1] [--work DIR]
+        [--objective volume|iou] [--min-volume 0.1] [--size PX] [--work DIR]
 
 `calibrate_segmenter.py` fits offsets for per-pixel IoU on small renders. The chain asks something
 else of the labels: the projection gives a point the class most views give it, and the volume of an
@@ -20,7 +20,10 @@ trial scores each class on its own objects and points. Per class it keeps the sh
 smallest median absolute volume error of its objects of --min-volume or more (--objective volume),
 or the largest 3D label IoU (--objective iou); ties go to the smaller shift. A last run with the
 chosen shifts together is reported, and the shifts are added to the model's output offsets. The
-metadata records the sites, the objective and the figures per trial.
+metadata records the sites, the objective and the figures per trial (an earlier fit moves to
+`chain_calibration_history`), and the ground one network
+pixel covered there (`network_pixel_m`, from the runs' ground sample and --size, default the model's
+input size): the shifts hold at that scale, and `segment --ground-sample` sizes photos to it.
 
 Judge the result on a site not used here (the case study, `scripts/bench_run.py`). Needs the `dev`
 or `train` extra (onnx). Every trial writes its masks and its measurement under --work
@@ -141,6 +144,7 @@ def main() -> int:
     parser.add_argument("--shifts", nargs="+", type=float, default=list(DEFAULT_SHIFTS))
     parser.add_argument("--objective", choices=("volume", "iou"), default="volume")
     parser.add_argument("--min-volume", type=float, default=0.1, metavar="M3")
+    parser.add_argument("--size", type=int, default=None, metavar="PX", help="network long side (default: the model's)")
     parser.add_argument("--work", type=Path, default=None)
     args = parser.parse_args()
 
@@ -164,7 +168,8 @@ def main() -> int:
     for site, _ in args.site:
         probs_dir = work / site.name / "probs"
         # segment skips the images it has done with this model and options, so a rerun costs little.
-        _quiet_cli(["segment", str(site / "images"), "-o", str(probs_dir), "--model", str(args.model), "--probs"])
+        _quiet_cli(["segment", str(site / "images"), "-o", str(probs_dir), "--model", str(args.model), "--probs"]
+                   + (["--size", str(args.size)] if args.size else []))  # fmt: skip
         probs_dirs.append(probs_dir)
 
     def shift_vector(values: dict[str, float]) -> np.ndarray:
@@ -200,6 +205,9 @@ def main() -> int:
     metadata = dict(model.metadata)
     previous = np.asarray(metadata.get("logit_bias", np.zeros(len(extra))), np.float32)
     metadata["logit_bias"] = (previous + extra).round(4).tolist()
+    if "chain_calibration" in metadata:  # an earlier fit (another scale, other sites): kept, oldest first
+        metadata["chain_calibration_history"] = [*metadata.get("chain_calibration_history", []),
+                                                 metadata["chain_calibration"]]  # fmt: skip
     metadata["chain_calibration"] = {
         # The sites by their spec's name and seed (scenes/calibration_*.toml), not this machine's paths.
         "sites": [
@@ -207,7 +215,8 @@ def main() -> int:
             for site, _ in args.site
         ],
         # The ground one network pixel covers on these sites' photos: the fit holds near it (see the card).
-        "network_pixel_m": network_pixel_m(args.site, model.input_size),
+        "network_pixel_m": network_pixel_m(args.site, args.size or model.input_size),
+        "network_long_side": args.size or model.input_size,
         "objective": args.objective,
         "min_volume_m3": args.min_volume,
         "shifts": {c: chosen[c] for c in args.classes},

@@ -40,11 +40,18 @@ def test_shipped_model_meets_the_contract_and_describes_itself(model):
     assert len(meta["logit_bias"]) == 6 and "demo" not in meta["calibration"]["sites"]
     assert meta["calibration"]["miou_debris_after"] > meta["calibration"]["miou_debris_before"]
     # The chain step: fitted on the two survey sites of scenes/calibration_*.toml, not on the case
-    # study or the demo, and its shift lowered the toilets' volume error there.
-    chain = meta["chain_calibration"]
-    assert [s["seed"] for s in chain["sites"]] == [7001, 7002]
-    toilet_before, toilet_after = chain["before"]["portable_toilet"], chain["after"]["portable_toilet"]
+    # study or the demo. The first fit (1024 px) moved the toilets and lowered their volume error there;
+    # the refit at the scale `run` now uses (1280 px on those photos) kept, per class, the best trial.
+    (first,) = meta["chain_calibration_history"]
+    assert first["shifts"]["portable_toilet"] == 1.0
+    toilet_before, toilet_after = first["before"]["portable_toilet"], first["after"]["portable_toilet"]
     assert toilet_after["median_abs_volume_error"] < toilet_before["median_abs_volume_error"]
+    chain = meta["chain_calibration"]
+    assert [s["seed"] for s in chain["sites"]] == [7001, 7002] == [s["seed"] for s in first["sites"]]
+    assert chain["network_long_side"] == 1280 and chain["network_pixel_m"] == pytest.approx(0.030, abs=0.001)
+    for name, shift in chain["shifts"].items():
+        errors = {float(k): v[name]["median_abs_volume_error"] for k, v in chain["trials"].items()}
+        assert errors[shift] == min(errors.values())
     shifts = np.array([chain["shifts"].get(c.name, 0.0) for c in CLASSES.classes])
     assert np.allclose(np.array(meta["logit_bias"]), np.array(chain["logit_bias_before"]) + shifts, atol=1e-4)
     # ... and the offsets the graph adds are the ones the metadata states.
