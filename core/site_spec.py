@@ -459,3 +459,19 @@ def load_spec(path: str | os.PathLike[str]) -> SiteSpec:
     except tomllib.TOMLDecodeError as exc:
         raise InputError(f"{path}: not valid TOML ({exc})") from None
     return parse_spec(data, str(path))
+
+
+def rendered_site_identity(sitedir: str | os.PathLike[str]) -> dict:
+    """{"name", "seed"} of a rendered site, as model metadata records the sites it used (not this
+    machine's paths): from truth/site.json, else truth/objects.json (which older renders carry
+    alone), else the folder's name and no seed."""
+    sitedir = Path(sitedir)
+    for record in ("site.json", "objects.json"):
+        path = sitedir / "truth" / record
+        if path.is_file():
+            try:
+                data = json.loads(path.read_text())
+            except ValueError:
+                raise InputError(f"{path}: not valid JSON") from None
+            return {"name": data.get("name", sitedir.name), "seed": data.get("seed")}
+    return {"name": sitedir.name, "seed": None}

@@ -49,6 +49,7 @@ from debris_twin.atomic import atomic_write
 from debris_twin.cli import main as cli
 from debris_twin.errors import DebrisTwinError
 from debris_twin.segment import load_segmenter
+from debris_twin.site_spec import rendered_site_identity
 from debris_twin.tables import load_classes
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -209,11 +210,7 @@ def main() -> int:
         metadata["chain_calibration_history"] = [*metadata.get("chain_calibration_history", []),
                                                  metadata["chain_calibration"]]  # fmt: skip
     metadata["chain_calibration"] = {
-        # The sites by their spec's name and seed (scenes/calibration_*.toml), not this machine's paths.
-        "sites": [
-            {k: json.loads((site / "truth" / "objects.json").read_text())[k] for k in ("name", "seed")}
-            for site, _ in args.site
-        ],
+        "sites": [rendered_site_identity(site) for site, _ in args.site],
         # The ground one network pixel covers on these sites' photos: the fit holds near it (see the card).
         "network_pixel_m": network_pixel_m(args.site, args.size or model.input_size),
         "network_long_side": args.size or model.input_size,

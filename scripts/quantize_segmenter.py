@@ -37,6 +37,7 @@ from debris_twin.segment import (
     read_rgb,
     segment_image,
 )
+from debris_twin.site_spec import rendered_site_identity
 from debris_twin.tables import load_classes
 
 OFFSET_NODE = "class_prior_correction"
@@ -134,11 +135,7 @@ def main() -> int:
             raise SystemExit(f"{args.out}: not written: the 8-bit model agrees with the float one on "
                              f"{100 * share:.2f} % of the calibration pixels, under {100 * args.min_agreement:g} %")
         proto = onnx.load(str(tmp))
-        sites = []
-        for site in args.sites:
-            info = site / "truth" / "site.json"
-            spec = json.loads(info.read_text()) if info.is_file() else {}
-            sites.append({"name": spec.get("name", site.name), "seed": spec.get("seed")})  # not this machine's paths
+        sites = [rendered_site_identity(site) for site in args.sites]
         metadata["quantization"] = {**record, "sites": sites, "label_agreement": round(share, 5)}
         del proto.metadata_props[:]
         helper.set_model_props(proto, {METADATA_KEY: json.dumps(metadata)})

@@ -251,3 +251,20 @@ def test_a_flight_line_shrunk_to_one_point_keeps_its_heading():
     assert len(site.shots) == 16
     for shot in site.shots:
         assert np.allclose(shot.R @ shot.R.T, np.eye(3), atol=1e-9)
+
+
+def test_rendered_site_identity_names_a_site_by_its_spec_not_its_path(tmp_path):
+    import json
+
+    from debris_twin.site_spec import rendered_site_identity
+
+    site = tmp_path / "copied_here"
+    (site / "truth").mkdir(parents=True)
+    assert rendered_site_identity(site) == {"name": "copied_here", "seed": None}
+    (site / "truth" / "objects.json").write_text(json.dumps({"name": "calibration_a", "seed": 7001, "objects": []}))
+    assert rendered_site_identity(site) == {"name": "calibration_a", "seed": 7001}
+    (site / "truth" / "site.json").write_text(json.dumps({"name": "calibration_b", "seed": 7002}))
+    assert rendered_site_identity(site) == {"name": "calibration_b", "seed": 7002}  # site.json first
+    (site / "truth" / "site.json").write_text("{not json")
+    with pytest.raises(InputError, match="site.json: not valid JSON"):
+        rendered_site_identity(site)
