@@ -26,6 +26,7 @@ from pathlib import Path
 from . import __version__
 from .atomic import atomic_write
 from .errors import DebrisTwinError, InputError
+from .georef import ground_sample
 from .segment import DEFAULT_MODEL, list_images
 
 REPO = Path(__file__).resolve().parents[1]
@@ -190,8 +191,8 @@ def _ground_sample(work: Path) -> float | None:
         georef = json.loads(path.read_text()).get("georef") or {}
     except (OSError, ValueError):
         return None
-    per_pixel = (georef.get("gsd") or {}).get("per_pixel")
-    return float(per_pixel) if per_pixel and not georef.get("unscaled") else None
+    sample = ground_sample(georef)
+    return sample[0] if sample else None
 
 
 def run(args: argparse.Namespace) -> int:

@@ -373,6 +373,15 @@ def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True) -> Simila
     return Similarity(scale, R, md - scale * R @ ms)
 
 
+def ground_sample(georef: dict) -> tuple[float, int] | None:
+    """(m of ground per photo pixel, photo long side in px) from the "georef" part of a
+    reconstruction.json; None when the reconstruction is not metric or states no figure."""
+    gsd = georef.get("gsd") or {}
+    if georef.get("unscaled") or not gsd.get("per_pixel") or not gsd.get("image_size"):
+        return None
+    return float(gsd["per_pixel"]), int(gsd["image_size"])
+
+
 def scale_sigma(dst: np.ndarray, residuals: np.ndarray) -> float | None:
     """Relative standard deviation of a fitted similarity's scale (0.01: 1 %), from its residuals.
 

@@ -21,7 +21,7 @@ import numpy as np
 from .atomic import atomic_write
 from .debris_table import read_table
 from .errors import InputError
-from .georef import LocalFrame
+from .georef import LocalFrame, ground_sample
 from .plyio import GeoOrigin, read_ply
 from .risk import urgency
 from .tables import ClassTable, load_categories, load_classes
@@ -140,9 +140,9 @@ def _survey_items(workdir: Path) -> list[str]:
             shown = "; ".join(f"{html.escape(str(n))} ({html.escape(str(why))})" for n, why in listed)
             text += f" Left out: {shown}{' ...' if len(rejected) > 5 else ''}."
         items.append(text)
-    gsd = georef.get("gsd") or {}
-    per_pixel, image_size = gsd.get("per_pixel"), gsd.get("image_size")
-    if per_pixel and not georef.get("unscaled"):
+    sample = ground_sample(georef)
+    if sample:
+        per_pixel, image_size = sample
         items.append(f"Ground sample: {100 * per_pixel:.1f} cm per photo pixel ({image_size} px photos).")
     source, rms = georef.get("source"), georef.get("rms_m")
     if source in ("exif", "geo.txt") and rms is not None:
@@ -163,7 +163,7 @@ def _survey_items(workdir: Path) -> list[str]:
     segment_path = workdir / "masks" / "segment.json"
     segment = json.loads(segment_path.read_text()) if segment_path.is_file() else {}
     long_side, calibrated = segment.get("network_long_side"), segment.get("calibrated_network_pixel_m")
-    if per_pixel and image_size and long_side and not georef.get("unscaled"):
+    if sample and long_side:
         network_pixel = per_pixel * image_size / long_side
         text = (f"The segmentation network saw the photos at {long_side} px, {100 * network_pixel:.1f} cm of "
                 "ground per network pixel")

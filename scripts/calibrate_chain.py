@@ -48,6 +48,7 @@ from tqdm import tqdm
 from debris_twin.atomic import atomic_write
 from debris_twin.cli import main as cli
 from debris_twin.errors import DebrisTwinError
+from debris_twin.georef import ground_sample
 from debris_twin.segment import load_segmenter
 from debris_twin.site_spec import rendered_site_identity
 from debris_twin.tables import load_classes
@@ -123,9 +124,9 @@ def network_pixel_m(sites: list[tuple[Path, Path]], long_side: int) -> float | N
     values = []
     for _, run in sites:
         path = run / "reconstruction.json"
-        gsd = json.loads(path.read_text()).get("georef", {}).get("gsd", {}) if path.is_file() else {}
-        if gsd.get("per_pixel") and gsd.get("image_size"):
-            values.append(gsd["per_pixel"] * gsd["image_size"] / long_side)
+        sample = ground_sample(json.loads(path.read_text()).get("georef") or {}) if path.is_file() else None
+        if sample:
+            values.append(sample[0] * sample[1] / long_side)
     return round(float(np.mean(values)), 4) if values else None
 
 
