@@ -86,6 +86,10 @@ def run_evaluate(args: argparse.Namespace) -> int:
           f"{100 * result.get('scale_error', float('nan')):+.2f} %; 3D label accuracy "
           f"{100 * result.get('label_accuracy', float('nan')):.1f} %, debris mean IoU "
           f"{_or_nan(result.get('debris_label_iou_mean')):.2f}")  # fmt: skip
+    if stated := s.get("stated_error"):
+        print(f"stated errors: {100 * stated['within_1_sigma']:.0f} % of the {stated['objects']} objects of "
+              f"{stated['min_volume_m3']} m3 or more within one sigma, {100 * stated['within_2_sigma']:.0f} % "
+              "within two (68 and 95 if honest)")  # fmt: skip
     print(f"wrote {args.workdir / 'evaluation.json'}")
     return 0
 

@@ -79,6 +79,17 @@ def _ranking(objects: list[dict], rows: list[dict], truth: dict, classes: ClassT
             "pairs_in_order": 1 - len(swaps) / pairs, "swaps": swaps}  # fmt: skip
 
 
+def stated_error_coverage(objects: list[dict], min_volume_m3: float = 0.1) -> dict | None:
+    """How honest the stated one-sigma volume errors are: the share of objects (of `min_volume_m3` or
+    more) whose error is within one and within two of them; 0.68 and 0.95 if they are."""
+    big = [o for o in objects if o["true_volume_m3"] >= min_volume_m3]
+    if not big:
+        return None
+    z = np.array([abs(o["volume_m3"] - o["true_volume_m3"]) / max(o["volume_err_m3"], 1e-12) for o in big])
+    return {"objects": len(big), "min_volume_m3": min_volume_m3, "within_1_sigma": float(np.mean(z <= 1.0)),
+            "within_2_sigma": float(np.mean(z <= 2.0))}  # fmt: skip
+
+
 def evaluate(workdir: str | os.PathLike[str], sitedir: str | os.PathLike[str], classes: ClassTable | None = None,
              match_m: float = 1.5) -> dict:  # fmt: skip
     workdir, sitedir = Path(workdir), Path(sitedir)
@@ -183,7 +194,8 @@ def evaluate(workdir: str | os.PathLike[str], sitedir: str | os.PathLike[str], c
             result["ranking"] = ranking
     errors = [abs(o["volume_error"]) for o in objects]
     result["summary"] = {"matched": len(objects), "missed": len(missed), "false": len(false),
-                         "median_abs_volume_error": float(np.median(errors)) if errors else None}  # fmt: skip
+                         "median_abs_volume_error": float(np.median(errors)) if errors else None,
+                         "stated_error": stated_error_coverage(objects)}  # fmt: skip
     with atomic_write(workdir / "evaluation.json", "w") as handle:
         json.dump(result, handle, indent=2)
     return result

@@ -42,7 +42,14 @@ Steps, all on a grid of cell size GS in the ground-registered frame:
 5. Footprint cells without top points (occlusion gaps) take the top of the nearest measured cell.
 
 Uncertainty per object (one standard deviation, independent terms added in quadrature):
-  edge:  (GS / 3) / sqrt(12) * P * h_mean  (the outline is known to a third of a cell; P its length)
+  edge:  sqrt(((GS / 3) / sqrt(12))^2 + s_outline^2) * P * h_mean  (P the outline's length). The first
+         part is the rasterisation (a third of a cell); s_outline is where the cloud and its labels put
+         the outline, which moves the whole outline at once: stereo smears depth edges outward and the
+         network's edges sit a pixel or two in or out. It is `outline_sigma_spacings` times the debris
+         points' spacing (about the photos' ground sample), fitted on held-out survey sites by
+         `scripts/calibrate_uncertainty.py`, or `outline_sigma_m` when given. Without it, 17-25 % of
+         the case study's objects of 0.1 m3 or more were within two stated sigmas (three
+         reconstructions); with it, 88-92 %.
   base:  A * s_base; local: ring-fit RMS / sqrt(n ring cells); global: RMS of the ring's ground
          around the plane (how far the single plane is from this object's own ground)
   top:   GS^2 * sqrt(sum over cells of s_cell^2 / n_cell)  (per-cell top estimate noise)
@@ -63,6 +70,9 @@ from .plyio import PointCloud
 from .tables import ClassTable
 
 SUBSAMPLES = 3  # per cell side, for the share of an outline cell inside an object
+# One sigma of the outline's position in debris-point spacings: scripts/calibrate_uncertainty.py on the
+# chain-calibration sites (seeds 7001 and 7002, the shipped network at 1280 px); figures in the README.
+OUTLINE_SIGMA_SPACINGS = 1.29
 
 
 @dataclass(frozen=True)
@@ -83,10 +93,14 @@ class MeasureParams:
     hidden_inset_m: float = 0.20  # ... but only this far inside the outline: the stereo smears outlines
     stray_rise_m: float = 0.10  # a sheet stack's cell top this far (or two bands) over its neighbours' is a stray
     stray_max_points: int = 3  # ... when its band holds no more points than this
+    outline_sigma_m: float | None = None  # where the outline is, one sigma; None: from the points' spacing
+    outline_sigma_spacings: float = OUTLINE_SIGMA_SPACINGS  # ... this many debris-point spacings
 
     def __post_init__(self) -> None:
         if not (self.grid_size > 0 and math.isfinite(self.grid_size)):
             raise InputError(f"--grid-size must be a positive number of metres, got {self.grid_size}")
+        if self.outline_sigma_m is not None and not (self.outline_sigma_m >= 0 and math.isfinite(self.outline_sigma_m)):
+            raise InputError(f"--outline-sigma must be zero or a positive number of metres, got {self.outline_sigma_m}")
         if self.ground not in ("local", "global"):
             raise InputError(f"--ground must be 'local' or 'global', got {self.ground!r}")
 
@@ -119,10 +133,12 @@ class MeasureResult:
     ground_plane: Plane
     params: MeasureParams
     warnings: list[str] = field(default_factory=list)
+    outline_sigma_m: float = 0.0  # the one the uncertainties used
 
     def summary(self) -> dict:
         return {
             "grid_size_m": self.params.grid_size,
+            "outline_sigma_m": round(self.outline_sigma_m, 5),
             "ground": self.params.ground,
             "ground_slope_deg": round(self.ground_plane.slope_deg, 4),
             "ground_rms_m": round(self.ground_plane.rms, 5),
@@ -407,6 +423,7 @@ class _Site:
     ground_height: np.ndarray  # (ny, nx) ground surface height, NaN where no ground point
     debris_halo: np.ndarray  # (ny, nx) near any debris: never ground for a ring
     to_site: Callable[[np.ndarray], np.ndarray]  # registered frame -> input coordinates
+    outline_sigma: float = 0.0  # m, one sigma of the outline's position (beyond the rasterisation)
 
 
 def _local_base(site: _Site, win: tuple[slice, slice], footprint: np.ndarray, fx: np.ndarray, fy: np.ndarray,
@@ -534,7 +551,8 @@ def _measure_component(
     area = gs * gs * float(weights.sum())
     h_mean = float(weighted.sum() / max(weights.sum(), 1e-12))
     filled_flat = filled[footprint]
-    s_edge = gs / SUBSAMPLES / math.sqrt(12.0) * _perimeter_cells(footprint) * gs * h_mean
+    s_outline = math.hypot(gs / SUBSAMPLES / math.sqrt(12.0), site.outline_sigma)
+    s_edge = s_outline * _perimeter_cells(footprint) * gs * h_mean
     s_top = gs * gs * math.sqrt(float(top_var[measured].sum()))
     s_fill = 0.5 * gs * gs * float(weighted[filled_flat].sum())
     return {
@@ -585,6 +603,7 @@ def measure_cloud(
         ground_height=grid.raster(g_cells, g_height),
         debris_halo=ndimage.binary_dilation(occupied_debris, structure=square, iterations=2),
         to_site=lambda p: p @ rot + plane.point + shift,
+        outline_sigma=outline_sigma(q, is_ground, params),
     )
     hidden = _hidden_ground(q, cls, site, classes, max(params.hidden_margin_m, params.noise_band_sigmas * noise))
     candidates = ndimage.binary_dilation(occupied_debris, structure=square)
@@ -642,7 +661,22 @@ def measure_cloud(
                 remap[k] = len(records)
                 records.append(record)
         point_record[of_class] = remap[point_label]
-    return _result(records, point_record, xyz, q, plane, params, warnings)
+    result = _result(records, point_record, xyz, q, plane, params, warnings)
+    result.outline_sigma_m = site.outline_sigma
+    return result
+
+
+def outline_sigma(q: np.ndarray, is_ground: np.ndarray, params: MeasureParams) -> float:
+    """One sigma of an outline's position (m): `outline_sigma_m`, else spacings of the debris points."""
+    if params.outline_sigma_m is not None:
+        return float(params.outline_sigma_m)
+    from .project import point_spacing
+
+    try:
+        # The debris surfaces are what is outlined; the ground's sampling can differ (trees, shadows).
+        return params.outline_sigma_spacings * point_spacing(q[~is_ground])
+    except InputError:  # fewer than two distinct debris points: there is no outline to place
+        return 0.0
 
 
 def _result(

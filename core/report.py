@@ -125,6 +125,14 @@ def _labels_text(workdir: Path, run_info: dict, classes: ClassTable) -> str:
             "list before relying on it.")  # fmt: skip
 
 
+def _outline_text(meta: dict) -> str:
+    sigma = meta.get("outline_sigma_m")
+    if not sigma:
+        return ""
+    return (f" (&plusmn; {100 * sigma:.1f} cm all round: the stereo and the network's edges, as measured on "
+            "held-out survey sites)")
+
+
 def _survey_items(workdir: Path) -> list[str]:
     """How good the survey behind the twin is: photos used, ground sample, placement and scale, and the
     ground each network pixel covered against what its volume calibration assumed. Plain-language <li>s."""
@@ -267,8 +275,9 @@ def write_report(workdir: str | os.PathLike[str], out: str | os.PathLike[str] | 
 
     parts.append("<h2>Method and limits</h2><ul>"
                  "<li>Volume: the 2.5D envelope over the registered ground (V = GS&sup2; &times; sum of heights), "
-                 f"grid {meta.get('grid_size_m', 0.05)} m; &plusmn; is one standard deviation from the outline, the "
-                 "ground fit, surface noise and the share of cells the cameras did not see.</li>"
+                 f"grid {meta.get('grid_size_m', 0.05)} m; &plusmn; is one standard deviation from where the outline "
+                 f"is{_outline_text(meta)}, the ground fit, surface noise and the share of cells the cameras did not "
+                 "see.</li>"
                  "<li>Mass: bulk density per envelope volume from the class table; a stack or bundle counts whole.</li>"
                  "<li>Energy (paper model): KE = &frac12; m U&sup2; at the category's lower-bound 1-minute wind; it "
                  "is an upper bound: it assumes the whole object flies at the full wind speed. The flight model "

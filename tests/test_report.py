@@ -6,6 +6,7 @@ from pathlib import Path
 
 from debris_twin.cli import main
 from debris_twin.debris_table import read_table
+from debris_twin.plyio import read_ply
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -27,6 +28,10 @@ def test_report_is_self_contained_and_ranked(tmp_path, capsys):
     expected = sorted(rows, key=lambda r: (int(r["flies_from_cat"]) or 99, -float(r["ke_cat3_J"])))
     assert ids == [r["id"] for r in expected]
     assert "Method and limits" in page and "Provenance" in page
+    # The outline's share of every stated error is named, at the size this cloud's spacing gives.
+    sigma = read_ply(out / "risk.ply").meta["outline_sigma_m"]
+    assert 0.01 < sigma < 0.2
+    assert f"&plusmn; {100 * sigma:.1f} cm all round" in page
 
 
 def test_report_says_what_labelled_the_photos_and_how_well(tmp_path):

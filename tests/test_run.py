@@ -33,6 +33,9 @@ def test_run_finds_every_object_and_measures_the_stacks(run_dir, capsys):
     # measuring's (seen: median 0.15 m), not the GPS's 0.8 m offset of the whole run.
     assert sorted(o["distance_m"] for o in result["objects"])[len(result["objects"]) // 2] < 0.3
     assert result["label_accuracy"] > 0.95
+    # The stated volume errors hold (seen: 8 of the 9 objects of 0.1 m3 or more within two sigma; the
+    # toilet whose roof and walls the stereo misses is not).
+    assert result["summary"]["stated_error"]["within_2_sigma"] >= 0.75, result["summary"]
     # The labels are paired with the truth's points after the camera similarity: with only the
     # objects' offset taken out, the 1 % scale error left 6 % of the points within 10 cm of one.
     assert result["label_alignment"] == "camera similarity"
