@@ -17,6 +17,12 @@ Method, per reference view (all numpy/OpenCV, vectorised over pixels):
 3. Each finer level (factor 2): the inverse depth is upsampled and refined by testing a few per-pixel
    hypotheses around it (a local sweep with per-pixel remaps), again with sub-step interpolation.
    This costs a full sweep only at the coarsest level, a few warps per source at full size.
+   Two more hypotheses per pixel are the nearest and the farthest depth within `propagate_radius`
+   pixels. A window at a depth edge matches the nearer surface best at the coarsest level, and local
+   steps cannot walk from a roof down to the ground, so the roof's depth would spread over the
+   ground beside it and stay there at every finer level: on the case study, points at roof height
+   up to 20 cm outside each portable toilet, which made them 9-15 % large with true labels (0-11 %
+   with these hypotheses; the median error of the objects of 0.5 m3 or more 5.2 -> 3.5 %).
 4. Pixels with a low NCC or too little texture are dropped (photometric map).
 5. Geometric consistency: a depth survives where at least `min_consistent` sources see the same
    surface (their depth reprojects within `max_reproj_px` and `max_rel_depth`), which removes
@@ -46,6 +52,7 @@ class MvsOptions:
     levels: int = 0  # pyramid levels (0: the coarsest, where the full sweep runs, about 200 px wide)
     window_radius: int = 2  # NCC window (2r+1)^2 at every level
     refine_steps: int = 2  # per-pixel hypotheses +-k steps at each finer level
+    propagate_radius: int = 3  # ... and the nearest and farthest depth within this many pixels (0: none)
     max_planes: int = 192
     min_ncc: float = 0.25  # photometric: mean NCC of the best sources
     min_texture: float = 0.004  # grey-level std (0..1) in the window; flat patches give no depth
@@ -405,15 +412,25 @@ def sweep_view(ref: DenseView, srcs: list[DenseView], ref_img: np.ndarray, src_i
             step = min(step, 1.0 / rate)  # about one pixel of epipolar motion at this level
             costs = [level.cost_pixels(rho + np.float32(j * step), k)
                      for j in range(-options.refine_steps, options.refine_steps + 1)]  # fmt: skip
+            n_local = len(costs)
+            jumps: list[np.ndarray] = []
+            if options.propagate_radius > 0:
+                kernel = np.ones((2 * options.propagate_radius + 1,) * 2, np.uint8)
+                jumps = [cv2.erode(rho, kernel), cv2.dilate(rho, kernel)]  # farthest, nearest
+                costs += [level.cost_pixels(h, k) for h in jumps]
             stack = np.stack(costs)
             j = np.argmax(stack, axis=0)
-            jj = np.clip(j, 1, len(costs) - 2)
             take = np.take_along_axis
             c0 = take(stack, j[None], 0)[0]
+            jumped = j >= n_local
+            j_local = np.where(jumped, options.refine_steps, j)
+            jj = np.clip(j_local, 1, n_local - 2)
             off = _subpixel(take(stack, (jj - 1)[None], 0)[0], take(stack, jj[None], 0)[0],
                             take(stack, (jj + 1)[None], 0)[0])  # fmt: skip
-            off[(j == 0) | (j == len(costs) - 1)] = 0.0
-            rho = rho + ((j - options.refine_steps) + off).astype(np.float32) * np.float32(step)
+            off[(j_local == 0) | (j_local == n_local - 1)] = 0.0
+            rho = rho + ((j_local - options.refine_steps) + off).astype(np.float32) * np.float32(step)
+            if jumps:
+                rho = np.where(jumped, np.where(j == n_local, jumps[0], jumps[1]), rho)
             score = c0
         np.clip(rho, rho_min * 0.5, rho_max * 2.0, out=rho)
     assert rho is not None and score is not None

@@ -301,6 +301,20 @@ def test_plane_sweep_recovers_depth(scene):
     assert score[ok].mean() > 0.7
 
 
+def test_depth_edges_stay_where_the_box_ends(scene):
+    views, images, depths = scene
+    ref, truth = views[0], depths[0]
+
+    def wrong_surface(options):
+        depth, _ = sweep_view(ref, [views[j] for j in ref.sources], images[0], [images[j] for j in ref.sources],
+                              options)  # fmt: skip
+        # A metre off at 25 m is the other surface: the box top's depth spread over the ground or back.
+        return int(np.count_nonzero((depth > 0) & (np.abs(depth - truth) > 1.0)))
+
+    # Seen 247 pixels without the neighbours' depths among the hypotheses, 196 with them.
+    assert wrong_surface(MvsOptions()) < 0.85 * wrong_surface(MvsOptions(propagate_radius=0))
+
+
 def test_consistency_and_normals(scene):
     views, images, depths = scene
     photometric = {}
