@@ -3,6 +3,7 @@
     python scripts/calibrate_chain.py MODEL.onnx --site SITEDIR RUNDIR [--site ...] -o OUT.onnx
         [--classes portable_toilet plywood] [--shifts -1 -0.5 0 0.5 1 1.5 2 2.5 3]
         [--objective volume|iou] [--min-volume 0.1] [--size PX] [--work DIR]
+        [--negatives DIR] [--max-false-share 0.01]
 
 `calibrate_segmenter.py` fits offsets for per-pixel IoU on small renders. The chain asks something
 else of the labels: the projection gives a point the class most views give it, and the volume of an
@@ -25,6 +26,13 @@ metadata records the sites, the objective and the figures per trial (an earlier 
 pixel covered there (`network_pixel_m`, from the runs' ground sample and --size, default the model's
 input size): the shifts hold at that scale, and `segment --ground-sample` sizes photos to it.
 
+Shifts towards a class also make the network call it where there is none. With --negatives DIR
+(photos with no debris, e.g. Brighton Beach's park), the shifts chosen must keep the share of their
+pixels called debris at the model's input size under --max-false-share (default 1 %, the project's
+bar): the combinations of per-class shifts are tried from the best volume figures down, and the
+first that stays under it is taken (no shift at all is always allowed). The metadata lists every
+combination tried and its share.
+
 Judge the result on a site not used here (the case study, `scripts/bench_run.py`). Needs the `dev`
 or `train` extra (onnx). Every trial writes its masks and its measurement under --work
 (default: OUT's folder / calibrate_chain), so an interrupted calibration resumes where it stopped.
@@ -35,6 +43,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
+import itertools
 import json
 import shutil
 import sys
@@ -104,6 +113,24 @@ def trial(site: Path, run: Path, probs: Path, shift: np.ndarray, work: Path) -> 
     return json.loads(done.read_text())
 
 
+def debris_share(log_probs: list[tuple[np.ndarray, np.ndarray]], shift: np.ndarray) -> float:
+    """Share of the pixels of these photos called debris with `shift` (by class id) added."""
+    debris = total = 0
+    for lp, ids in log_probs:
+        labels = ids[np.argmax(lp + shift[ids][:, None, None].astype(lp.dtype), axis=0)]
+        debris += int(np.count_nonzero(labels))
+        total += labels.size
+    return debris / max(total, 1)
+
+
+def load_log_probs(probs_dir: Path) -> list[tuple[np.ndarray, np.ndarray]]:
+    out = []
+    for npz in sorted(probs_dir.glob("*.npz")):
+        with np.load(npz) as data:
+            out.append((np.log(np.maximum(data["probs"].astype(np.float32), 1e-8)), data["class_ids"]))
+    return out
+
+
 def pooled(per_site: list[dict], class_name: str, min_volume: float) -> dict:
     """One class's figures over all sites: the median over all their objects, the mean IoU."""
     errors = [
@@ -148,6 +175,8 @@ def main() -> int:
     parser.add_argument("--min-volume", type=float, default=0.1, metavar="M3")
     parser.add_argument("--size", type=int, default=None, metavar="PX", help="network long side (default: the model's)")
     parser.add_argument("--work", type=Path, default=None)
+    parser.add_argument("--negatives", type=Path, default=None, metavar="DIR", help="photos with no debris")
+    parser.add_argument("--max-false-share", type=float, default=0.01, metavar="SHARE")
     args = parser.parse_args()
 
     classes = load_classes()
@@ -163,6 +192,8 @@ def main() -> int:
         for need in (site / "images", site / "truth" / "objects.json", run / "dense" / "fused.ply", run / "sparse"):
             if not need.exists():
                 raise SystemExit(f"{need}: missing (SITEDIR must be a synthetic site, RUNDIR a debris-twin run of it)")
+    if args.negatives is not None and not any(args.negatives.glob("*")):
+        raise SystemExit(f"{args.negatives}: no photos (--negatives must be a folder of photos with no debris)")
     work = args.work or args.out.parent / "calibrate_chain"
     shifts = sorted(set(args.shifts) | {0.0})
 
@@ -195,7 +226,29 @@ def main() -> int:
             value = figures["median_abs_volume_error"] if figures["median_abs_volume_error"] is not None else 1e9
         return (round(value, 4), abs(s))
 
-    chosen = {c: min(shifts, key=lambda s, c=c: badness(table[f"{s:+g}"][c], s)) for c in args.classes}
+    # Every combination of per-class shifts, best volume figures first: without a false-alarm bar the
+    # first is each class's own best trial, as the classes' objects lie apart.
+    def combo_badness(combo: tuple[float, ...]) -> tuple[float, float]:
+        parts = [badness(table[f"{s:+g}"][c], s) for c, s in zip(args.classes, combo, strict=True)]
+        return (round(sum(p[0] for p in parts), 4), sum(p[1] for p in parts))
+
+    combos = sorted(itertools.product(shifts, repeat=len(args.classes)), key=combo_badness)
+    chosen = dict(zip(args.classes, combos[0], strict=True))
+    negatives = None
+    if args.negatives is not None:
+        neg_dir = work / "negatives" / "probs"
+        _quiet_cli(["segment", str(args.negatives), "-o", str(neg_dir), "--model", str(args.model), "--probs"])
+        neg = load_log_probs(neg_dir)
+        checked = []
+        for combo in combos:
+            values = dict(zip(args.classes, combo, strict=True))
+            share = debris_share(neg, shift_vector(values))
+            checked.append({"shifts": values, "false_share": round(share, 5)})
+            if share <= args.max_false_share or not any(combo):
+                chosen = values
+                break
+        negatives = {"images": args.negatives.name, "photos": len(neg), "network_long_side": model.input_size,
+                     "max_false_share": args.max_false_share, "checked": checked}  # fmt: skip
     chosen_name = "chosen_" + "_".join(f"{chosen[c]:+g}" for c in args.classes)
     final_runs = [
         trial(site, run, probs, shift_vector(chosen), work / site.name / chosen_name)
@@ -222,6 +275,7 @@ def main() -> int:
         "before": table["+0"],
         "after": final,
         "trials": table,
+        **({"negatives": negatives} if negatives else {}),
     }
     proto = with_added_bias(args.model, extra, metadata)
     with atomic_write(args.out, "wb") as handle:
@@ -231,6 +285,9 @@ def main() -> int:
         print(f"{c}: shift {chosen[c]:+g}; median |volume error| {b['median_abs_volume_error']} -> "
               f"{a['median_abs_volume_error']} over {a['objects']} objects; "
               f"3D IoU {b['label_iou']} -> {a['label_iou']}")  # fmt: skip
+    if negatives:
+        print(f"false alarms on {negatives['photos']} photos of {args.negatives}: "
+              + ", ".join(f"{c['shifts']} {100 * c['false_share']:.2f} %" for c in negatives["checked"]))
     print(f"wrote {args.out}")
     return 0
 

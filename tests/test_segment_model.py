@@ -41,17 +41,23 @@ def test_shipped_model_meets_the_contract_and_describes_itself(model):
     assert meta["calibration"]["miou_debris_after"] > meta["calibration"]["miou_debris_before"]
     # The chain step: fitted on the two survey sites of scenes/calibration_*.toml, not on the case
     # study or the demo. The first fit (1024 px) moved the toilets and lowered their volume error there;
-    # the refit at the scale `run` now uses (1280 px on those photos) kept, per class, the best trial.
-    (first,) = meta["chain_calibration_history"]
+    # each refit since (1280 px on those photos, the scale `run` uses; then on the clouds of the stereo
+    # that keeps depth edges in place) kept, per class, the best trial.
+    first = meta["chain_calibration_history"][0]
     assert first["shifts"]["portable_toilet"] == 1.0
     toilet_before, toilet_after = first["before"]["portable_toilet"], first["after"]["portable_toilet"]
     assert toilet_after["median_abs_volume_error"] < toilet_before["median_abs_volume_error"]
     chain = meta["chain_calibration"]
     assert [s["seed"] for s in chain["sites"]] == [7001, 7002] == [s["seed"] for s in first["sites"]]
     assert chain["network_long_side"] == 1280 and chain["network_pixel_m"] == pytest.approx(0.030, abs=0.001)
-    for name, shift in chain["shifts"].items():
+    # Each class's best trial comes first; the shifts taken are the first combination that keeps the
+    # park's false alarms (Brighton Beach, at the model's input size) under the 1 % bar.
+    (*rejected, taken) = chain["negatives"]["checked"]
+    for name, shift in rejected[0]["shifts"].items() if rejected else taken["shifts"].items():
         errors = {float(k): v[name]["median_abs_volume_error"] for k, v in chain["trials"].items()}
         assert errors[shift] == min(errors.values())
+    assert all(r["false_share"] > chain["negatives"]["max_false_share"] for r in rejected)
+    assert taken["shifts"] == chain["shifts"] and taken["false_share"] <= chain["negatives"]["max_false_share"]
     shifts = np.array([chain["shifts"].get(c.name, 0.0) for c in CLASSES.classes])
     assert np.allclose(np.array(meta["logit_bias"]), np.array(chain["logit_bias_before"]) + shifts, atol=1e-4)
     # ... and the offsets the graph adds are the ones the metadata states.
