@@ -670,12 +670,17 @@ def outline_sigma(q: np.ndarray, is_ground: np.ndarray, params: MeasureParams) -
     """One sigma of an outline's position (m): `outline_sigma_m`, else spacings of the debris points."""
     if params.outline_sigma_m is not None:
         return float(params.outline_sigma_m)
+    return params.outline_sigma_spacings * debris_spacing(q, is_ground)
+
+
+def debris_spacing(xyz: np.ndarray, is_ground: np.ndarray) -> float:
+    """Median nearest-neighbour distance of the debris points (m); 0 with fewer than two distinct ones."""
     from .project import point_spacing
 
     try:
         # The debris surfaces are what is outlined; the ground's sampling can differ (trees, shadows).
-        return params.outline_sigma_spacings * point_spacing(q[~is_ground])
-    except InputError:  # fewer than two distinct debris points: there is no outline to place
+        return point_spacing(xyz[~is_ground])
+    except InputError:  # there is no outline to place
         return 0.0
 
 

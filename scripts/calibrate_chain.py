@@ -76,14 +76,22 @@ def _quiet_cli(argv: list[str]) -> None:
         raise SystemExit(f"debris-twin {' '.join(argv)} failed ({code}):\n{buffer.getvalue()[-2000:]}")
 
 
+def read_log_probs(npz: Path) -> tuple[np.ndarray, np.ndarray]:
+    """A `segment --probs` file as (log-probabilities C x H x W, the class id of each channel)."""
+    with np.load(npz) as data:
+        return np.log(np.maximum(data["probs"].astype(np.float32), 1e-8)), data["class_ids"]
+
+
+def shifted_labels(log_probs: np.ndarray, ids: np.ndarray, shift: np.ndarray) -> np.ndarray:
+    """Class ids per pixel with `shift` (indexed by class id) added to the log-probabilities."""
+    return ids[np.argmax(log_probs + shift[ids][:, None, None].astype(log_probs.dtype), axis=0)]
+
+
 def write_masks(probs_dir: Path, shift: np.ndarray, out_dir: Path) -> None:
     """Label images from `segment --probs` files with `shift` (indexed by class id) added to the log-probabilities."""
     out_dir.mkdir(parents=True, exist_ok=True)
     for npz in sorted(probs_dir.glob("*.npz")):
-        with np.load(npz) as data:
-            probs, ids = data["probs"], data["class_ids"]
-        log_probs = np.log(np.maximum(probs.astype(np.float32), 1e-8)) + shift[ids][:, None, None]
-        ok, encoded = cv2.imencode(".png", ids[np.argmax(log_probs, axis=0)].astype(np.uint8))
+        ok, encoded = cv2.imencode(".png", shifted_labels(*read_log_probs(npz), shift).astype(np.uint8))
         if not ok:
             raise SystemExit(f"{out_dir / npz.stem}.png: could not encode the mask")
         with atomic_write(out_dir / f"{npz.stem}.png", "wb") as handle:
@@ -117,18 +125,10 @@ def debris_share(log_probs: list[tuple[np.ndarray, np.ndarray]], shift: np.ndarr
     """Share of the pixels of these photos called debris with `shift` (by class id) added."""
     debris = total = 0
     for lp, ids in log_probs:
-        labels = ids[np.argmax(lp + shift[ids][:, None, None].astype(lp.dtype), axis=0)]
+        labels = shifted_labels(lp, ids, shift)
         debris += int(np.count_nonzero(labels))
         total += labels.size
     return debris / max(total, 1)
-
-
-def load_log_probs(probs_dir: Path) -> list[tuple[np.ndarray, np.ndarray]]:
-    out = []
-    for npz in sorted(probs_dir.glob("*.npz")):
-        with np.load(npz) as data:
-            out.append((np.log(np.maximum(data["probs"].astype(np.float32), 1e-8)), data["class_ids"]))
-    return out
 
 
 def pooled(per_site: list[dict], class_name: str, min_volume: float) -> dict:
@@ -238,7 +238,7 @@ def main() -> int:
     if args.negatives is not None:
         neg_dir = work / "negatives" / "probs"
         _quiet_cli(["segment", str(args.negatives), "-o", str(neg_dir), "--model", str(args.model), "--probs"])
-        neg = load_log_probs(neg_dir)
+        neg = [read_log_probs(npz) for npz in sorted(neg_dir.glob("*.npz"))]
         checked = []
         for combo in combos:
             values = dict(zip(args.classes, combo, strict=True))

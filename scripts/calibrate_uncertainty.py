@@ -34,15 +34,16 @@ import numpy as np
 from debris_twin.atomic import atomic_write
 from debris_twin.cli import main as cli
 from debris_twin.evaluate import evaluate
+from debris_twin.measure import debris_spacing
 from debris_twin.plyio import read_ply
-from debris_twin.project import point_spacing
 
 LINKED = ("labelled.ply", "sparse", "reconstruction.json")
 
 
-def debris_spacing(labelled: Path) -> float:
+def labelled_spacing(labelled: Path) -> float:
+    """The debris-point spacing `measure` scales its outline sigma by, for this labelled cloud."""
     cloud = read_ply(labelled)
-    return point_spacing(cloud.xyz[np.asarray(cloud.points["class"]) != 0])
+    return debris_spacing(cloud.xyz, np.asarray(cloud.points["class"]) == 0)
 
 
 def measured_errors(site: Path, run: Path, sigma_m: float, work: Path) -> list[dict]:
@@ -62,7 +63,7 @@ def measured_errors(site: Path, run: Path, sigma_m: float, work: Path) -> list[d
 
 def site_terms(site: Path, run: Path, work: Path, min_volume: float) -> dict:
     """Per object of --min-volume or more: error, sigma_0 and sigma_1 (m^3), and the spacing used."""
-    spacing = debris_spacing(run / "labelled.ply")
+    spacing = labelled_spacing(run / "labelled.ply")
     at_0 = measured_errors(site, run, 0.0, work / "sigma_0")
     at_1 = {o["truth"]: o for o in measured_errors(site, run, spacing, work / "sigma_1")}
     objects = []
