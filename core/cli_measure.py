@@ -37,6 +37,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--outline-sigma", type=float, default=None, metavar="M",
                    help="one sigma of where an object's outline is, for the stated volume errors (default: "
                    f"{MeasureParams.outline_sigma_spacings} x the debris points' spacing)")  # fmt: skip
+    p.add_argument("--scale-sigma", type=float, default=None, metavar="FRACTION",
+                   help="one sigma of the cloud's scale, e.g. 0.005 for 0.5 %%, for the stated volume errors "
+                   "(default: the reconstruction's fit, from the cloud's metadata)")  # fmt: skip
     p.add_argument("--classes", type=Path, default=None, metavar="FILE", help="class table TOML (default: built-in)")
     p.set_defaults(func=run)
 
@@ -75,7 +78,8 @@ def print_table(result: MeasureResult, stream: TextIO | None = None) -> None:
 
 def run(args: argparse.Namespace) -> int:
     classes = load_classes(args.classes)
-    params = MeasureParams(grid_size=args.grid_size, ground=args.ground, outline_sigma_m=args.outline_sigma)
+    params = MeasureParams(grid_size=args.grid_size, ground=args.ground, outline_sigma_m=args.outline_sigma,
+                           scale_sigma=args.scale_sigma)
     cloud = read_ply(args.cloud)
     result = measure_cloud(cloud, classes, params, where=str(args.cloud), progress=True)
     # Everything is computed before anything is written: a bad input leaves OUTDIR as it was.

@@ -139,7 +139,8 @@ def import_reconstruction(
             info = {"source": f"EPSG:{code}"}
         elif dense is not None and dense.geo is not None:
             sim, origin, unscaled = Similarity.identity(), dense.geo, bool(dense.meta.get("unscaled", False))
-            info = {"source": "cloud geo origin"}
+            # The cloud keeps its placement, and with it what its maker knew of its scale.
+            info = {"source": "cloud geo origin", "scale_sigma": dense.meta.get("scale_sigma")}
         elif scale_from is not None:
             s = scale_from[6] / check_scale_from(scale_from)
             sim, origin, unscaled = Similarity(s, np.eye(3), np.zeros(3)), None, False
@@ -160,7 +161,8 @@ def import_reconstruction(
     if dense is not None:
         xyz = sim.apply(dense.xyz) if info.get("source") not in ("cloud geo origin",) else dense.xyz
         fields = {c: dense.points[c] for c in ("red", "green", "blue") if dense.has(c)}
-        meta = {"stage": "import-reconstruction", "unscaled": unscaled, "georef": info.get("source")}
+        meta = {"stage": "import-reconstruction", "unscaled": unscaled, "georef": info.get("source"),
+                "scale_sigma": info.get("scale_sigma")}  # fmt: skip
         write_ply(workdir / "dense" / "fused.ply", PointCloud(make_points(xyz, **fields), origin, meta))
         n_points = len(xyz)
     report = {

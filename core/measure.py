@@ -54,6 +54,9 @@ Uncertainty per object (one standard deviation, independent terms added in quadr
          around the plane (how far the single plane is from this object's own ground)
   top:   GS^2 * sqrt(sum over cells of s_cell^2 / n_cell)  (per-cell top estimate noise)
   fill:  0.5 * GS^2 * sum of heights of filled cells  (an interpolated cell may be off by half)
+  scale: 3 * s_scale * V  (s_scale the georeferencing fit's one-sigma scale, `scale_sigma` in the cloud's
+         metadata, or `scale_sigma` when given). It moves every object's volume by the same fraction, so it
+         does not change their order, but an object's true volume is as far off the stated one with it.
 """
 
 from __future__ import annotations
@@ -95,12 +98,15 @@ class MeasureParams:
     stray_max_points: int = 3  # ... when its band holds no more points than this
     outline_sigma_m: float | None = None  # where the outline is, one sigma; None: from the points' spacing
     outline_sigma_spacings: float = OUTLINE_SIGMA_SPACINGS  # ... this many debris-point spacings
+    scale_sigma: float | None = None  # one sigma of the cloud's scale, a fraction; None: its metadata's, else 0
 
     def __post_init__(self) -> None:
         if not (self.grid_size > 0 and math.isfinite(self.grid_size)):
             raise InputError(f"--grid-size must be a positive number of metres, got {self.grid_size}")
         if self.outline_sigma_m is not None and not (self.outline_sigma_m >= 0 and math.isfinite(self.outline_sigma_m)):
             raise InputError(f"--outline-sigma must be zero or a positive number of metres, got {self.outline_sigma_m}")
+        if self.scale_sigma is not None and not (0 <= self.scale_sigma < 1):
+            raise InputError(f"--scale-sigma must be a fraction from 0 to 1, got {self.scale_sigma}")
         if self.ground not in ("local", "global"):
             raise InputError(f"--ground must be 'local' or 'global', got {self.ground!r}")
 
@@ -134,11 +140,13 @@ class MeasureResult:
     params: MeasureParams
     warnings: list[str] = field(default_factory=list)
     outline_sigma_m: float = 0.0  # the one the uncertainties used
+    scale_sigma: float | None = None  # the one the uncertainties used; None: the cloud did not say
 
     def summary(self) -> dict:
         return {
             "grid_size_m": self.params.grid_size,
             "outline_sigma_m": round(self.outline_sigma_m, 5),
+            "scale_sigma": None if self.scale_sigma is None else round(self.scale_sigma, 6),
             "ground": self.params.ground,
             "ground_slope_deg": round(self.ground_plane.slope_deg, 4),
             "ground_rms_m": round(self.ground_plane.rms, 5),
@@ -661,9 +669,26 @@ def measure_cloud(
                 remap[k] = len(records)
                 records.append(record)
         point_record[of_class] = remap[point_label]
+    scale = cloud_scale_sigma(cloud, params, where)
+    for record in records:
+        record["volume_err"] = math.hypot(record["volume_err"], 3.0 * (scale or 0.0) * record["volume"])
     result = _result(records, point_record, xyz, q, plane, params, warnings)
     result.outline_sigma_m = site.outline_sigma
+    result.scale_sigma = scale
     return result
+
+
+def cloud_scale_sigma(cloud: PointCloud, params: MeasureParams, where: str) -> float | None:
+    """One sigma of the cloud's scale (a fraction): `params.scale_sigma`, else what the reconstruction
+    wrote in the cloud's metadata; None when neither says (an imported or older cloud)."""
+    if params.scale_sigma is not None:
+        return float(params.scale_sigma)
+    value = cloud.meta.get("scale_sigma")
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int | float) or not 0 <= value < 1:
+        raise InputError(f"{where}: scale_sigma in the metadata must be a fraction from 0 to 1, got {value!r}")
+    return float(value)
 
 
 def outline_sigma(q: np.ndarray, is_ground: np.ndarray, params: MeasureParams) -> float:

@@ -850,8 +850,9 @@ def reconstruct(images_dir: str | os.PathLike[str], workdir: str | os.PathLike[s
         k_st, stereo = stages.run("stereo", stereo_key, [dense / "stereo" / "depth_maps"],
                                   lambda: _stereo(dense, dense_mode, options, _hash(stereo_key), progress))  # fmt: skip
         report["dense"]["stereo"] = {k: v for k, v in stereo.items() if k != "views"}
+        # The scale's sigma travels with the cloud so that measure can state each volume's error in full.
         meta = {"stage": "reconstruct", "unscaled": unscaled, "georef": georef.get("source"),
-                "registered": len(registered)}  # fmt: skip
+                "registered": len(registered), "scale_sigma": georef.get("scale_sigma")}  # fmt: skip
         fusion_key = {"up": k_st, "geo": georef.get("geo"), "meta": meta,
                       "opts": [options.fusion_min_pixels, options.fusion_max_reproj_error,
                                options.fusion_max_depth_error,

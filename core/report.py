@@ -133,7 +133,7 @@ def _outline_text(meta: dict) -> str:
             "held-out survey sites)")
 
 
-def _survey_items(workdir: Path) -> list[str]:
+def _survey_items(workdir: Path, meta: dict) -> list[str]:
     """How good the survey behind the twin is: photos used, ground sample, placement and scale, and the
     ground each network pixel covered against what its volume calibration assumed. Plain-language <li>s."""
     items = []
@@ -165,9 +165,13 @@ def _survey_items(workdir: Path) -> list[str]:
                      "that of the distance.")  # fmt: skip
     sigma = georef.get("scale_sigma")
     if sigma:
+        # Older measurements left the scale out of each object's error; say which kind this one is.
+        included = meta.get("scale_sigma") is not None
         items.append(f"Scale: &plusmn; {100 * sigma:.1f} % (one standard deviation, from the fit above), so every "
-                     f"volume, mass and energy carries a further &plusmn; {300 * sigma:.1f} % that moves them all "
-                     "together; it does not change the order of the list.")  # fmt: skip
+                     f"volume, mass and energy carries {'' if included else 'a further '}&plusmn; "
+                     f"{300 * sigma:.1f} % that moves them all together"
+                     f"{' (part of each object&rsquo;s &plusmn;)' if included else ''}; it does not change the order "
+                     "of the list.")  # fmt: skip
     segment_path = workdir / "masks" / "segment.json"
     segment = json.loads(segment_path.read_text()) if segment_path.is_file() else {}
     long_side, calibrated = segment.get("network_long_side"), segment.get("calibrated_network_pixel_m")
@@ -276,8 +280,8 @@ def write_report(workdir: str | os.PathLike[str], out: str | os.PathLike[str] | 
     parts.append("<h2>Method and limits</h2><ul>"
                  "<li>Volume: the 2.5D envelope over the registered ground (V = GS&sup2; &times; sum of heights), "
                  f"grid {meta.get('grid_size_m', 0.05)} m; &plusmn; is one standard deviation from where the outline "
-                 f"is{_outline_text(meta)}, the ground fit, surface noise and the share of cells the cameras did not "
-                 "see.</li>"
+                 f"is{_outline_text(meta)}, the ground fit, surface noise, the share of cells the cameras did not "
+                 f"see{' and the scale' if meta.get('scale_sigma') else ''}.</li>"
                  "<li>Mass: bulk density per envelope volume from the class table; a stack or bundle counts whole.</li>"
                  "<li>Energy (paper model): KE = &frac12; m U&sup2; at the category's lower-bound 1-minute wind; it "
                  "is an upper bound: it assumes the whole object flies at the full wind speed. The flight model "
@@ -288,7 +292,7 @@ def write_report(workdir: str | os.PathLike[str], out: str | os.PathLike[str] | 
                  "buildings or under trees is missed. Objects of one class that touch are counted as one.</li>"
                  "<li>Flight speeds assume nothing holds the object but its weight; ties and ballast raise them.</li>"
                  "</ul>")  # fmt: skip
-    survey = _survey_items(workdir)
+    survey = _survey_items(workdir, meta)
     if survey:
         parts.append("<h2>How good the survey is</h2><ul>" + "".join(f"<li>{item}</li>" for item in survey) + "</ul>")
     parts.append("<h2>Provenance</h2><table>")

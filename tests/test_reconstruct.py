@@ -102,6 +102,9 @@ def test_fused_cloud_format_and_depth_maps(survey):
     assert cloud.names == ("x", "y", "z", "red", "green", "blue")
     assert cloud.points.dtype["x"] == np.float64 and cloud.points.dtype["red"] == np.uint8
     assert cloud.geo == result.geo and cloud.meta["unscaled"] is False
+    # The GPS fit's scale sigma travels with the cloud, for measure's stated errors.
+    assert cloud.meta["scale_sigma"] == result.report["georef"]["scale_sigma"]
+    assert 0 < cloud.meta["scale_sigma"] < 0.05
     assert len(cloud) > 30_000
     z = cloud.xyz[:, 2]
     # Cameras fly about 40 m above the park; almost every point is ground, cars, low vegetation.
@@ -217,6 +220,7 @@ def test_import_reconstruction_georeferences_a_model(survey, tmp_path):
     assert code == 0
     cloud = read_ply(tmp_path / "imp2" / "dense" / "fused.ply")
     assert cloud.geo == result.geo and not cloud.meta["unscaled"]
+    assert cloud.meta["scale_sigma"] == result.report["georef"]["scale_sigma"]
     assert len(cloud) == len(read_ply(work / "dense" / "fused.ply"))
     # Nothing to place it by (a plain COLMAP fused.ply in the model frame): unscaled, which measure refuses.
     plain = read_ply(work / "dense" / "fused.ply")
@@ -274,7 +278,7 @@ def test_scale_from_two_points(no_gps):
     new = {v.name: v for v in read_model(work / "sparse")}
     assert np.linalg.norm(new[SUBSET[0]].center - new[SUBSET[2]].center) == pytest.approx(27.2, rel=1e-6)
     cloud = read_ply(work / "dense" / "fused.ply")
-    assert cloud.meta["unscaled"] is False
+    assert cloud.meta["unscaled"] is False and cloud.meta["scale_sigma"] is None  # as good as the distance given
     # The dense cloud grew with the cameras: its depth below them is now metres (about 40 m).
     cz = np.median([v.center[2] for v in new.values()])
     assert 25 < abs(np.median(cloud.xyz[:, 2]) - cz) < 60

@@ -4,6 +4,9 @@ import re
 import shutil
 from pathlib import Path
 
+import numpy as np
+import pytest
+
 from debris_twin.cli import main
 from debris_twin.debris_table import read_table
 from debris_twin.plyio import read_ply
@@ -75,6 +78,7 @@ def test_report_says_how_good_the_survey_is(tmp_path):
     assert "29 of 30 used. Left out: 0029.jpg (only 12 features)" in survey
     assert "3.0 cm per photo pixel" in survey and "within 0.91 m RMS" in survey
     assert "&plusmn; 0.9 %" in survey and "further &plusmn; 2.8 %" in survey  # volumes go with the scale cubed
+    # measure read no scale sigma from this cloud: the report must not claim the objects' errors hold it.
     # 3.04 cm x 800 / 1024 = 2.4 cm per network pixel, finer than the 3.8 cm of the calibration.
     assert "2.4 cm of ground per network pixel" in survey and "fitted at 3.8 cm</b>" in survey
     assert "come out wider" in survey
@@ -82,3 +86,14 @@ def test_report_says_how_good_the_survey_is(tmp_path):
     (out / "masks" / "segment.json").write_text(json.dumps(segment))
     assert main(["report", str(out)]) == 0
     assert "close to the 3.8 cm its volume calibration" in (out / "report.html").read_text()
+    # Measured with the survey's scale sigma, each object's error holds it, and the report says so.
+    before = {r["id"]: r for r in read_table(out / "debris.csv")}
+    assert main(["measure", str(tmp_path / "c.ply"), "-o", str(out), "--scale-sigma", "0.0093"]) == 0
+    assert main(["risk", str(out)]) == 0 and main(["report", str(out)]) == 0
+    for row in read_table(out / "debris.csv"):
+        old = before[row["id"]]
+        assert row["volume_err_m3"] == pytest.approx(np.hypot(old["volume_err_m3"], 0.0279 * row["volume_m3"]),
+                                                     abs=2e-5)  # fmt: skip
+    page = (out / "report.html").read_text()
+    assert "carries &plusmn; 2.8 % that moves them all together (part of each object&rsquo;s &plusmn;)" in page
+    assert "did not see and the scale." in page

@@ -83,6 +83,10 @@ def test_truth_labels_give_every_object_at_its_volume(runs):
     assert result["summary"] == {**result["summary"], "matched": 5, "missed": 0, "false": 0}
     assert abs(result["scale_error"]) < 0.005 and result["camera_offset_m"] < 0.1
     assert result["label_accuracy"] > 0.97
+    # The GPS fit's scale sigma reached measure through the clouds, and is in every stated error.
+    georef = json.loads((runs["truth"] / "reconstruction.json").read_text())["georef"]
+    measured = read_ply(runs["truth"] / "measured.ply").meta
+    assert georef["scale_sigma"] > 0 and measured["scale_sigma"] == pytest.approx(georef["scale_sigma"], rel=1e-5)
     for obj in result["objects"]:
         assert abs(obj["volume_error"]) < TOLERANCE[obj["class"]], obj
 

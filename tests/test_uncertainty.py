@@ -80,3 +80,34 @@ def test_a_negative_outline_sigma_is_refused(tmp_path, capsys):
     code = main(["measure", str(tmp_path / "c.ply"), "-o", str(tmp_path / "out"), "--outline-sigma", "-0.01"])
     assert code == 2
     assert "--outline-sigma must be zero or a positive number of metres, got -0.01" in capsys.readouterr().err
+
+
+def test_the_scale_term_adds_three_scale_sigmas_of_each_volume_in_quadrature():
+    _, cloud = standard_site(0.0)
+    assert "scale_sigma" not in cloud.meta
+    unknown = measure_cloud(cloud, CLASSES)
+    assert unknown.scale_sigma is None and unknown.summary()["scale_sigma"] is None
+    cloud.meta = {**cloud.meta, "scale_sigma": 0.01}  # as reconstruct writes it from the GPS fit
+    from_meta = measure_cloud(cloud, CLASSES)
+    given = measure_cloud(cloud, CLASSES, MeasureParams(scale_sigma=0.02))  # the option wins over the metadata
+    assert from_meta.summary()["scale_sigma"] == 0.01 and given.scale_sigma == 0.02
+    for u, m, g in zip(unknown.objects, from_meta.objects, given.objects, strict=True):
+        assert u.volume_m3 == m.volume_m3 == g.volume_m3
+        assert m.volume_err_m3 == pytest.approx(np.hypot(u.volume_err_m3, 0.03 * u.volume_m3), rel=1e-9)
+        assert g.volume_err_m3 == pytest.approx(np.hypot(u.volume_err_m3, 0.06 * u.volume_m3), rel=1e-9)
+
+
+@pytest.mark.parametrize("value", [-0.01, 1.5])
+def test_a_scale_sigma_outside_zero_to_one_is_refused(tmp_path, capsys, value):
+    code = main(["measure", str(tmp_path / "c.ply"), "-o", str(tmp_path / "out"), "--scale-sigma", str(value)])
+    assert code == 2
+    assert f"--scale-sigma must be a fraction from 0 to 1, got {value}" in capsys.readouterr().err
+
+
+def test_a_bad_scale_sigma_in_the_metadata_names_the_file(tmp_path):
+    from debris_twin.errors import InputError
+
+    _, cloud = standard_site(0.0)
+    cloud.meta = {**cloud.meta, "scale_sigma": "big"}
+    with pytest.raises(InputError, match=r"c\.ply: scale_sigma in the metadata must be a fraction"):
+        measure_cloud(cloud, CLASSES, where="c.ply")
