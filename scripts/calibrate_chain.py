@@ -30,8 +30,9 @@ Shifts towards a class also make the network call it where there is none. With -
 (photos with no debris, e.g. Brighton Beach's park), the shifts chosen must keep the share of their
 pixels called debris at the model's input size under --max-false-share (default 1 %, the project's
 bar): the combinations of per-class shifts are tried from the best volume figures down, and the
-first that stays under it is taken (no shift at all is always allowed). The metadata lists every
-combination tried and its share.
+first that stays under it is taken (no shift at all is always allowed). A class is only offered the
+shifts that do at least as well for its own objects as no shift, so one class is never moved the
+wrong way to make room for another. The metadata lists every combination tried and its share.
 
 Judge the result on a site not used here (the case study, `scripts/bench_run.py`). Needs the `dev`
 or `train` extra (onnx). Every trial writes its masks and its measurement under --work
@@ -47,6 +48,7 @@ import itertools
 import json
 import shutil
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -164,6 +166,55 @@ def with_added_bias(model_path: Path, extra: np.ndarray, metadata: dict) -> onnx
     return calibrate_segmenter.with_logit_bias(model_path, extra, metadata)
 
 
+def badness(figures: dict, shift: float, objective: str) -> tuple[float, float]:
+    """Smaller is better: the objective's figure, then the size of the shift (ties go to the smaller)."""
+    if objective == "iou":
+        value = -(figures["label_iou"] if figures["label_iou"] is not None else -1.0)
+    else:
+        value = figures["median_abs_volume_error"] if figures["median_abs_volume_error"] is not None else 1e9
+    return (round(value, 4), abs(shift))
+
+
+def choose_shifts(
+    table: dict[str, dict[str, dict]],
+    classes: list[str],
+    shifts: list[float],
+    objective: str,
+    false_share: Callable[[dict[str, float]], float] | None,
+    max_false_share: float,
+) -> tuple[dict[str, float], list[dict]]:
+    """The per-class shifts to take from the trials' figures (table[f"{shift:+g}"][class]).
+
+    Every combination of per-class shifts is ranked by its summed figures, best first: without a
+    false-alarm bar the first is each class's own best trial, as the classes' objects lie apart.
+    With `false_share` (the negatives' debris share for a combination), the first combination under
+    `max_false_share` is taken; no shift at all always is. A class is only offered the shifts that do
+    at least as well for its own objects as no shift: the bar is shared, and without this rule a class
+    could be pushed the wrong way to make room for another (on four sites: plywood -0.5, 3.1 -> 4.6 %,
+    to let the toilets take +0.5; judged on the case study the pair did worse, 9.8 % against 7.4 %).
+    Returns the shifts and the combinations checked against the bar with their shares.
+    """
+
+    def combo_badness(combo: tuple[float, ...]) -> tuple[float, float]:
+        parts = [badness(table[f"{s:+g}"][c], s, objective) for c, s in zip(classes, combo, strict=True)]
+        return (round(sum(p[0] for p in parts), 4), sum(p[1] for p in parts))
+
+    allowed = [[s for s in shifts
+                if badness(table[f"{s:+g}"][c], 0.0, objective)[0] <= badness(table["+0"][c], 0.0, objective)[0]]
+               for c in classes]  # fmt: skip
+    combos = sorted(itertools.product(*allowed), key=combo_badness)
+    if false_share is None:
+        return dict(zip(classes, combos[0], strict=True)), []
+    checked = []
+    for combo in combos:
+        values = dict(zip(classes, combo, strict=True))
+        share = false_share(values)
+        checked.append({"shifts": values, "false_share": round(share, 5)})
+        if share <= max_false_share or not any(combo):
+            return values, checked
+    raise AssertionError("no shift at all is always among the combinations")
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("model", type=Path)
@@ -219,34 +270,18 @@ def main() -> int:
         ]
         table[f"{s:+g}"] = {c: pooled(runs, c, args.min_volume) for c in args.classes}
 
-    def badness(figures: dict, s: float) -> tuple[float, float]:
-        if args.objective == "iou":
-            value = -(figures["label_iou"] if figures["label_iou"] is not None else -1.0)
-        else:
-            value = figures["median_abs_volume_error"] if figures["median_abs_volume_error"] is not None else 1e9
-        return (round(value, 4), abs(s))
-
-    # Every combination of per-class shifts, best volume figures first: without a false-alarm bar the
-    # first is each class's own best trial, as the classes' objects lie apart.
-    def combo_badness(combo: tuple[float, ...]) -> tuple[float, float]:
-        parts = [badness(table[f"{s:+g}"][c], s) for c, s in zip(args.classes, combo, strict=True)]
-        return (round(sum(p[0] for p in parts), 4), sum(p[1] for p in parts))
-
-    combos = sorted(itertools.product(shifts, repeat=len(args.classes)), key=combo_badness)
-    chosen = dict(zip(args.classes, combos[0], strict=True))
     negatives = None
+    check: Callable[[dict[str, float]], float] | None = None
     if args.negatives is not None:
         neg_dir = work / "negatives" / "probs"
         _quiet_cli(["segment", str(args.negatives), "-o", str(neg_dir), "--model", str(args.model), "--probs"])
         neg = [read_log_probs(npz) for npz in sorted(neg_dir.glob("*.npz"))]
-        checked = []
-        for combo in combos:
-            values = dict(zip(args.classes, combo, strict=True))
-            share = debris_share(neg, shift_vector(values))
-            checked.append({"shifts": values, "false_share": round(share, 5)})
-            if share <= args.max_false_share or not any(combo):
-                chosen = values
-                break
+
+        def check(values: dict[str, float]) -> float:
+            return debris_share(neg, shift_vector(values))
+
+    chosen, checked = choose_shifts(table, args.classes, shifts, args.objective, check, args.max_false_share)
+    if args.negatives is not None:
         negatives = {"images": args.negatives.name, "photos": len(neg), "network_long_side": model.input_size,
                      "max_false_share": args.max_false_share, "checked": checked}  # fmt: skip
     chosen_name = "chosen_" + "_".join(f"{chosen[c]:+g}" for c in args.classes)

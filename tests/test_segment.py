@@ -267,6 +267,28 @@ def test_calibrated_model_adds_its_offsets_to_the_logits(tmp_path):
     np.testing.assert_allclose(run(shifted), run(plain) + bias[None, :, None, None], atol=1e-6)
 
 
+def test_chain_calibration_never_moves_a_class_the_wrong_way_to_make_room_for_another():
+    chain = _script("calibrate_chain")
+    # Median volume errors per shift, as on the four calibration sites: both classes do best at +0.5.
+    errors = {"portable_toilet": {-0.5: 0.119, 0.0: 0.102, 0.5: 0.085, 1.0: 0.133},
+              "plywood": {-0.5: 0.046, 0.0: 0.031, 0.5: 0.029, 1.0: 0.032}}  # fmt: skip
+    table = {f"{s:+g}": {c: {"median_abs_volume_error": e[s], "label_iou": 0.7} for c, e in errors.items()}
+             for s in (-0.5, 0.0, 0.5, 1.0)}  # fmt: skip
+    classes, shifts = list(errors), [-0.5, 0.0, 0.5, 1.0]
+    chosen, checked = chain.choose_shifts(table, classes, shifts, "volume", None, 0.01)
+    assert chosen == {"portable_toilet": 0.5, "plywood": 0.5} and checked == []
+    # Toilets pushed up raise the park's false alarms and plywood pulled down lowers them: the pair
+    # (+0.5, -0.5) would pass the bar, but plywood would pay for the toilets with its own error.
+    share = lambda v: 0.009 + 0.003 * v["portable_toilet"] + 0.004 * v["plywood"]  # noqa: E731
+    chosen, checked = chain.choose_shifts(table, classes, shifts, "volume", share, 0.01)
+    assert chosen == {"portable_toilet": 0.0, "plywood": 0.0}
+    assert all(v["shifts"]["plywood"] >= 0 and v["shifts"]["portable_toilet"] >= 0 for v in checked)
+    assert [v["false_share"] > 0.01 for v in checked] == [True] * (len(checked) - 1) + [False]
+    # Under a looser bar the best pair passes at once.
+    assert chain.choose_shifts(table, classes, shifts, "volume", share, 0.02)[0] == {"portable_toilet": 0.5,
+                                                                                   "plywood": 0.5}  # fmt: skip
+
+
 def test_chain_calibration_adds_its_shifts_to_the_offsets_already_there(tmp_path):
     calibrate, chain = _script("calibrate_segmenter"), _script("calibrate_chain")
     path = _linear_model(tmp_path, metadata={**IDENTITY_META, "input_size": 96})

@@ -39,20 +39,26 @@ def test_shipped_model_meets_the_contract_and_describes_itself(model):
     # Calibrated on the held-out sites, never on the demo site this file judges it on.
     assert len(meta["logit_bias"]) == 6 and "demo" not in meta["calibration"]["sites"]
     assert meta["calibration"]["miou_debris_after"] > meta["calibration"]["miou_debris_before"]
-    # The chain step: fitted on the two survey sites of scenes/calibration_*.toml, not on the case
-    # study or the demo. The first fit (1024 px) moved the toilets and lowered their volume error there;
-    # each refit since (1280 px on those photos, the scale `run` uses; then on the clouds of the stereo
-    # that keeps depth edges in place) kept, per class, the best trial.
+    # The chain step: fitted on the survey sites of scenes/calibration_*.toml, not on the case study or
+    # the demo. The first fit (1024 px, sites a and b) moved the toilets and lowered their volume error
+    # there; the refits since (1280 px on those photos, the scale `run` uses; on the clouds of the stereo
+    # that keeps depth edges in place; on four sites, c and d with taller stacks) kept the offsets.
     first = meta["chain_calibration_history"][0]
     assert first["shifts"]["portable_toilet"] == 1.0
     toilet_before, toilet_after = first["before"]["portable_toilet"], first["after"]["portable_toilet"]
     assert toilet_after["median_abs_volume_error"] < toilet_before["median_abs_volume_error"]
     chain = meta["chain_calibration"]
-    assert [s["seed"] for s in chain["sites"]] == [7001, 7002] == [s["seed"] for s in first["sites"]]
+    assert [s["seed"] for s in first["sites"]] == [7001, 7002]
+    assert [s["seed"] for s in chain["sites"]] == [7001, 7002, 7003, 7004]
     assert chain["network_long_side"] == 1280 and chain["network_pixel_m"] == pytest.approx(0.030, abs=0.001)
     # Each class's best trial comes first; the shifts taken are the first combination that keeps the
-    # park's false alarms (Brighton Beach, at the model's input size) under the 1 % bar.
+    # park's false alarms (Brighton Beach, at the model's input size) under the 1 % bar, with no class
+    # at a shift that does worse for it than none.
     (*rejected, taken) = chain["negatives"]["checked"]
+    for combo in chain["negatives"]["checked"]:
+        for name, shift in combo["shifts"].items():
+            figure = chain["trials"][f"{shift:+g}"][name]["median_abs_volume_error"]
+            assert figure <= chain["trials"]["+0"][name]["median_abs_volume_error"]
     for name, shift in rejected[0]["shifts"].items() if rejected else taken["shifts"].items():
         errors = {float(k): v[name]["median_abs_volume_error"] for k, v in chain["trials"].items()}
         assert errors[shift] == min(errors.values())
