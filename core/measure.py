@@ -47,9 +47,9 @@ Uncertainty per object (one standard deviation, independent terms added in quadr
          the outline, which moves the whole outline at once: stereo smears depth edges outward and the
          network's edges sit a pixel or two in or out. It is `outline_sigma_spacings` times the debris
          points' spacing (about the photos' ground sample), fitted on held-out survey sites by
-         `scripts/calibrate_uncertainty.py`, or `outline_sigma_m` when given. Without it, 17-25 % of
-         the case study's objects of 0.1 m3 or more were within two stated sigmas (three
-         reconstructions); with it, 88-92 %.
+         `scripts/calibrate_uncertainty.py` (the smallest k that puts 95 % of their objects within two
+         sigmas), or `outline_sigma_m` when given. Without it, 17-25 % of the case study's objects of
+         0.1 m3 or more were within two stated sigmas (three reconstructions); with it, 96 %.
   base:  A * s_base; local: ring-fit RMS / sqrt(n ring cells); global: RMS of the ring's ground
          around the plane (how far the single plane is from this object's own ground)
   top:   GS^2 * sqrt(sum over cells of s_cell^2 / n_cell)  (per-cell top estimate noise)
@@ -74,8 +74,8 @@ from .tables import ClassTable
 
 SUBSAMPLES = 3  # per cell side, for the share of an outline cell inside an object
 # One sigma of the outline's position in debris-point spacings: scripts/calibrate_uncertainty.py on the
-# chain-calibration sites (seeds 7001 and 7002, the shipped network at 1280 px); figures in the README.
-OUTLINE_SIGMA_SPACINGS = 1.29
+# four chain-calibration sites (seeds 7001-7004, the shipped network at 1280 px); figures in the README.
+OUTLINE_SIGMA_SPACINGS = 1.46
 
 
 @dataclass(frozen=True)

@@ -13,8 +13,9 @@ the debris points (about the photos' ground sample).
 For each --site (a synthetic site with truth and a run folder holding its `labelled.ply`, `sparse/`
 and `reconstruction.json`), this measures the labelled cloud twice, with an outline sigma of 0 and of
 one point spacing, and pairs the objects with the truth (`evaluate`). A stated sigma is then
-sigma(k)^2 = sigma_0^2 + k^2 (sigma_1^2 - sigma_0^2) for k spacings, and the fit is the k at which the
-errors of the objects of --min-volume or more have a root mean square of one sigma. The --check
+sigma(k)^2 = sigma_0^2 + k^2 (sigma_1^2 - sigma_0^2) for k spacings, and the fit is the smallest k at
+which 95 % of the objects of --min-volume or more are within two sigmas (one gross miss does not widen
+every other object's error, as a root mean square of one would). The --check
 sites are only judged at the fitted k: the shares of their objects within one and two sigma (0.68
 and 0.95 for honest errors). Nothing in the repository changes; put the k into
 `debris_twin.measure.OUTLINE_SIGMA_SPACINGS` by hand, with the figures, when it should ship.
@@ -82,22 +83,30 @@ def z_scores(objects: list[dict], k: float) -> np.ndarray:
     return np.array([o["error_m3"] for o in objects]) / np.maximum(sigma, 1e-12)
 
 
-def fit_k(objects: list[dict], k_max: float = 50.0) -> float:
-    """The k at which the z-scores' root mean square is 1 (0 when it is at most 1 already)."""
-    def rms(k: float) -> float:
-        return float(np.sqrt(np.mean(z_scores(objects, k) ** 2)))
+def fit_k(objects: list[dict], k_max: float = 50.0, share: float = 0.95) -> float:
+    """The smallest k at which `share` of the objects are within two stated sigmas (0 when they are already).
+
+    Two sigmas holding 95 % is what `evaluate` judges. A root mean square of one, the fit before this,
+    is ruled by the worst object: on four sites one stack the network nearly missed (-79 %, z = 11)
+    took k from 1.3 to 2.4 and left 94 % of the others within one sigma. No outline error explains
+    such a miss, so it should not widen every other object's error.
+    """
+
+    def within_two(k: float) -> float:
+        return float(np.mean(np.abs(z_scores(objects, k)) <= 2.0))
 
     if not objects:
         raise SystemExit("no objects of --min-volume or more were matched on the --site sites")
-    if rms(0.0) <= 1.0:
+    if within_two(0.0) >= share:
         return 0.0
     lo, hi = 0.0, k_max
-    if rms(hi) > 1.0:
-        raise SystemExit(f"even {k_max} spacings leave the errors over one sigma: is the run the site's?")
-    for _ in range(60):  # the rms falls as k grows
+    if within_two(hi) < share:
+        raise SystemExit(f"even {k_max} spacings leave fewer than {share:.0%} of the errors within two sigmas: "
+                         "is the run the site's?")  # fmt: skip
+    for _ in range(60):  # the share grows with k
         mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if rms(mid) > 1.0 else (lo, mid)
-    return 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if within_two(mid) < share else (lo, mid)
+    return hi
 
 
 def coverage(objects: list[dict], k: float) -> dict:

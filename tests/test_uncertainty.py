@@ -61,6 +61,10 @@ def test_fit_recovers_the_outline_sigma_of_simulated_errors():
     assert script.coverage(objects, 0.0)["within_2_sigma"] < 0.6
     # Errors already within their stated sigma need no outline term.
     assert script.fit_k([{**o, "error_m3": 0.1 * o["sigma_0"]} for o in objects]) == 0.0
+    # A few gross misses (an object the network nearly lost) do not widen every other object's error:
+    # a fit to a root mean square of one would more than double k here.
+    gross = [{**o, "error_m3": 30 * o["sigma_1"]} for o in objects[:5]]
+    assert script.fit_k(gross + objects) == pytest.approx(k, rel=0.05)
 
 
 def test_stated_error_coverage_counts_objects_of_the_size_asked():
