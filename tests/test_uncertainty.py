@@ -9,6 +9,7 @@ import pytest
 from debris_twin.cli import main
 from debris_twin.evaluate import stated_error_coverage
 from debris_twin.measure import OUTLINE_SIGMA_SPACINGS, MeasureParams, measure_cloud
+from debris_twin.plyio import PointCloud
 from debris_twin.project import point_spacing
 from debris_twin.tables import load_classes
 from sites import standard_site
@@ -91,7 +92,8 @@ def test_the_scale_term_adds_three_scale_sigmas_of_each_volume_in_quadrature():
     assert "scale_sigma" not in cloud.meta
     unknown = measure_cloud(cloud, CLASSES)
     assert unknown.scale_sigma is None and unknown.summary()["scale_sigma"] is None
-    cloud.meta = {**cloud.meta, "scale_sigma": 0.01}  # as reconstruct writes it from the GPS fit
+    # A copy: standard_site's clouds are cached and shared with the other tests.
+    cloud = PointCloud(cloud.points, cloud.geo, {**cloud.meta, "scale_sigma": 0.01})  # as reconstruct writes it
     from_meta = measure_cloud(cloud, CLASSES)
     given = measure_cloud(cloud, CLASSES, MeasureParams(scale_sigma=0.02))  # the option wins over the metadata
     assert from_meta.summary()["scale_sigma"] == 0.01 and given.scale_sigma == 0.02
@@ -112,6 +114,6 @@ def test_a_bad_scale_sigma_in_the_metadata_names_the_file(tmp_path):
     from debris_twin.errors import InputError
 
     _, cloud = standard_site(0.0)
-    cloud.meta = {**cloud.meta, "scale_sigma": "big"}
+    cloud = PointCloud(cloud.points, cloud.geo, {**cloud.meta, "scale_sigma": "big"})
     with pytest.raises(InputError, match=r"c\.ply: scale_sigma in the metadata must be a fraction"):
         measure_cloud(cloud, CLASSES, where="c.ply")
