@@ -432,6 +432,7 @@ class _Site:
     debris_halo: np.ndarray  # (ny, nx) near any debris: never ground for a ring
     to_site: Callable[[np.ndarray], np.ndarray]  # registered frame -> input coordinates
     outline_sigma: float = 0.0  # m, one sigma of the outline's position (beyond the rasterisation)
+    scale_sigma: float = 0.0  # one sigma of the cloud's scale, a fraction
 
 
 def _local_base(site: _Site, win: tuple[slice, slice], footprint: np.ndarray, fx: np.ndarray, fy: np.ndarray,
@@ -563,9 +564,10 @@ def _measure_component(
     s_edge = s_outline * _perimeter_cells(footprint) * gs * h_mean
     s_top = gs * gs * math.sqrt(float(top_var[measured].sum()))
     s_fill = 0.5 * gs * gs * float(weighted[filled_flat].sum())
+    s_scale = 3.0 * site.scale_sigma * volume  # volumes go with the scale cubed
     return {
         "volume": volume,
-        "volume_err": math.sqrt(s_edge**2 + (area * s_base) ** 2 + s_top**2 + s_fill**2),
+        "volume_err": math.sqrt(s_edge**2 + (area * s_base) ** 2 + s_top**2 + s_fill**2 + s_scale**2),
         "area": area,
         "height": float(heights.max()),
         "base": base_kind,
@@ -586,6 +588,7 @@ def measure_cloud(
 
     params = params or MeasureParams()
     validate_labelled(cloud, classes, where)
+    scale = cloud_scale_sigma(cloud, params, where)
     gs = params.grid_size
     xyz = cloud.xyz
     cls = np.asarray(cloud.points["class"]).astype(np.int64)
@@ -612,6 +615,7 @@ def measure_cloud(
         debris_halo=ndimage.binary_dilation(occupied_debris, structure=square, iterations=2),
         to_site=lambda p: p @ rot + plane.point + shift,
         outline_sigma=outline_sigma(q, is_ground, params),
+        scale_sigma=scale or 0.0,
     )
     hidden = _hidden_ground(q, cls, site, classes, max(params.hidden_margin_m, params.noise_band_sigmas * noise))
     candidates = ndimage.binary_dilation(occupied_debris, structure=square)
@@ -669,9 +673,6 @@ def measure_cloud(
                 remap[k] = len(records)
                 records.append(record)
         point_record[of_class] = remap[point_label]
-    scale = cloud_scale_sigma(cloud, params, where)
-    for record in records:
-        record["volume_err"] = math.hypot(record["volume_err"], 3.0 * (scale or 0.0) * record["volume"])
     result = _result(records, point_record, xyz, q, plane, params, warnings)
     result.outline_sigma_m = site.outline_sigma
     result.scale_sigma = scale

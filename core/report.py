@@ -281,7 +281,7 @@ def write_report(workdir: str | os.PathLike[str], out: str | os.PathLike[str] | 
                  "<li>Volume: the 2.5D envelope over the registered ground (V = GS&sup2; &times; sum of heights), "
                  f"grid {meta.get('grid_size_m', 0.05)} m; &plusmn; is one standard deviation from where the outline "
                  f"is{_outline_text(meta)}, the ground fit, surface noise, the share of cells the cameras did not "
-                 f"see{' and the scale' if meta.get('scale_sigma') else ''}.</li>"
+                 f"see{' and the scale' if meta.get('scale_sigma') is not None else ''}.</li>"
                  "<li>Mass: bulk density per envelope volume from the class table; a stack or bundle counts whole.</li>"
                  "<li>Energy (paper model): KE = &frac12; m U&sup2; at the category's lower-bound 1-minute wind; it "
                  "is an upper bound: it assumes the whole object flies at the full wind speed. The flight model "

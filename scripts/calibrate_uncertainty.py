@@ -93,7 +93,7 @@ def fit_k(objects: list[dict], k_max: float = 50.0, share: float = 0.95) -> floa
     """
 
     def within_two(k: float) -> float:
-        return float(np.mean(np.abs(z_scores(objects, k)) <= 2.0))
+        return coverage(objects, k)["within_2_sigma"]
 
     if not objects:
         raise SystemExit("no objects of --min-volume or more were matched on the --site sites")
