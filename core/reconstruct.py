@@ -37,6 +37,7 @@ import os
 import shutil
 import threading
 import time
+import uuid
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -44,7 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import atomic_write
-from .errors import InputError
+from .errors import DebrisTwinError, InputError
 from .georef import (
     GcpObservation,
     LocalFrame,
@@ -195,6 +196,14 @@ class Stages:
         self.bar.close()
 
     def run(self, name: str, key: dict, outputs: list[Path], fn: Callable[[], dict]) -> tuple[str, dict]:
+        """Run `fn` unless this stage's stamp says it ran with `key`; returns (the key later stages chain
+        on, its result).
+
+        The returned key also names the run that made the outputs. A stage run again with the same
+        inputs (its stamp lost, or an output removed) makes new outputs, and everything after it must
+        run again: undistorting again replaces `dense/` with empty `stereo/` folders, and a stereo
+        stage that went by its inputs alone would be skipped and leave fusion nothing to fuse.
+        """
         digest = _hash(key)
         self.bar.set_postfix_str(name)
         self.bar.update(0)
@@ -208,18 +217,21 @@ class Stages:
                 self.report["stages"][name] = {**stamp.get("timing", {}), "skipped": True}
                 self.on_change()
                 self.bar.update(1)
-                return digest, stamp.get("result", {})
+                # Stamps from before run ids chain on the key alone, so that old work folders resume.
+                chained = _hash({"key": digest, "run": stamp["run"]}) if "run" in stamp else digest
+                return chained, stamp.get("result", {})
         stamp_path.unlink(missing_ok=True)
         start = time.perf_counter()
         with PeakMemory() as mem:
             result = fn()
         timing = {"seconds": round(time.perf_counter() - start, 2), "peak_rss_mb": round(mem.peak / 2**20, 1)}
+        run_id = uuid.uuid4().hex
         with atomic_write(stamp_path, "w") as handle:
-            json.dump({"key": digest, "timing": timing, "result": result}, handle, default=str)
+            json.dump({"key": digest, "run": run_id, "timing": timing, "result": result}, handle, default=str)
         self.report["stages"][name] = {**timing, "skipped": False}
         self.on_change()
         self.bar.update(1)
-        return digest, result
+        return _hash({"key": digest, "run": run_id}), result
 
 
 def _replace_dir(tmp: Path, final: Path) -> None:
@@ -670,13 +682,17 @@ def _fuse(dense: Path, options: ReconstructOptions, geo: GeoOrigin | None, meta:
                            options=opts, output_type="PLY")  # fmt: skip
     with open(raw, "rb") as handle:
         v = PlyData.read(handle)["vertex"].data
-    xyz = np.column_stack([v["x"], v["y"], v["z"]]).astype(np.float64)
-    points = make_points(xyz, red=np.asarray(v["red"], np.uint8), green=np.asarray(v["green"], np.uint8),
-                         blue=np.asarray(v["blue"], np.uint8))  # fmt: skip
-    write_ply(dense / "fused.ply", PointCloud(points, geo, meta))
     raw.unlink()
     for extra in dense.glob(".fused_colmap.ply*"):
         extra.unlink()
+    xyz = np.column_stack([v["x"], v["y"], v["z"]]).astype(np.float64)
+    if len(xyz) == 0:
+        raise DebrisTwinError(f"{dense / 'stereo' / 'depth_maps'}: stereo fusion found no point that "
+                              f"{options.fusion_min_pixels} views agree on; the depth maps are empty or disagree "
+                              "(reconstruction.json: dense.stereo)")  # fmt: skip
+    points = make_points(xyz, red=np.asarray(v["red"], np.uint8), green=np.asarray(v["green"], np.uint8),
+                         blue=np.asarray(v["blue"], np.uint8))  # fmt: skip
+    write_ply(dense / "fused.ply", PointCloud(points, geo, meta))
     return {"points": int(len(xyz))}
 
 

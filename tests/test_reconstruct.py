@@ -156,7 +156,34 @@ def test_rerun_skips_unchanged_stages(survey):
                        "stereo": True, "fusion": False}  # fmt: skip
     n4 = result.report["dense"]["points"]
     result = reconstruct(images, work, FAST)
-    assert result.report["dense"]["points"] > n4
+    n2 = result.report["dense"]["points"]
+    assert n2 > n4
+    # Undistorting again (its images removed) replaces dense/ with empty stereo folders: the stereo must
+    # run again too, not be skipped on its unchanged inputs and leave fusion nothing to fuse.
+    shutil.rmtree(work / "dense" / "images")
+    result = reconstruct(images, work, FAST)
+    skipped = {k: v["skipped"] for k, v in result.report["stages"].items()}
+    assert skipped == {"features": True, "matches": True, "mapping": True, "georef": True, "undistort": False,
+                       "stereo": False, "fusion": False}  # fmt: skip
+    # Within a few points, not to the point (111,500 against 111,475 when this was written).
+    assert result.report["dense"]["points"] == pytest.approx(n2, rel=0.005)
+    assert len(read_ply(fused)) == result.report["dense"]["points"]
+
+
+def test_fusion_of_empty_depth_maps_is_an_error(survey, tmp_path):
+    from debris_twin.errors import DebrisTwinError
+    from debris_twin.mvs import write_colmap_array
+    from debris_twin.reconstruct import _fuse
+
+    _, work, _ = survey
+    dense = tmp_path / "dense"
+    shutil.copytree(work / "dense", dense, symlinks=True)
+    for path in (dense / "stereo" / "depth_maps").glob("*.geometric.bin"):
+        write_colmap_array(path, np.zeros_like(read_colmap_array(path)))
+    with pytest.raises(DebrisTwinError, match=r"depth_maps: stereo fusion found no point"):
+        _fuse(dense, FAST, None, {})
+    assert not (dense / "fused.ply").exists() or (dense / "fused.ply").read_bytes() == (
+        work / "dense" / "fused.ply").read_bytes()  # fmt: skip
 
 
 def test_control_points_override_gps(survey, tmp_path):

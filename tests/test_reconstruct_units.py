@@ -382,3 +382,34 @@ def test_negative_worker_count_is_refused():
     with pytest.raises(InputError, match="workers must be 0"):
         ReconstructOptions(workers=-1).validate()
     ReconstructOptions(workers=0).validate()
+
+
+def test_a_stage_run_again_makes_the_later_stages_run_again(tmp_path):
+    from debris_twin.reconstruct import Stages
+
+    runs: list[str] = []
+    out = tmp_path / "out.txt"
+
+    def chain() -> dict:
+        stages = Stages(tmp_path, {"stages": {}}, lambda: None)
+        k_a, _ = stages.run("a", {"input": 1}, [out], lambda: (runs.append("a"), out.write_text("a"), {})[-1])
+        stages.run("b", {"up": k_a}, [], lambda: (runs.append("b"), {})[-1])
+        return stages.report["stages"]
+
+    chain()
+    assert runs == ["a", "b"]
+    assert all(s["skipped"] for s in chain().values()) and runs == ["a", "b"]
+    out.unlink()  # a's output gone: a runs again, with the same inputs, and b must follow
+    report = chain()
+    assert runs == ["a", "b", "a", "b"] and not report["b"]["skipped"]
+    # A stamp from before run ids still resumes.
+    stamp = tmp_path / ".stages" / "a.json"
+    import json
+
+    data = json.loads(stamp.read_text())
+    del data["run"]
+    stamp.write_text(json.dumps(data))
+    chain()  # b's key changes once, to the one an old work folder would have had
+    assert runs[-1] == "b"
+    chain()
+    assert runs == ["a", "b", "a", "b", "b"]
