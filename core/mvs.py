@@ -37,13 +37,15 @@ since the NCC threshold rejects the windows that do not fit.
 from __future__ import annotations
 
 import os
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from .atomic import atomic_write
-from .errors import InputError
+from .errors import DebrisTwinError, InputError
 
 
 @dataclass(frozen=True)
@@ -637,12 +639,23 @@ def run_mvs(dense_dir: str | os.PathLike[str], options: MvsOptions, progress: bo
         return dict(pairs)
     # Spawned, not forked: the parent may hold OpenCV's or COLMAP's threads, which a fork would copy
     # in whatever state they are. Chunks of neighbouring views keep each worker's image cache useful.
+    # A process pool from concurrent.futures, not multiprocessing.Pool: when a worker dies (killed for
+    # memory, or unable to start) the latter starts another one for ever and the run hangs; this one
+    # says so, and the views already written are kept for the rerun.
     context = multiprocessing.get_context("spawn")
-    with context.Pool(workers, initializer=_worker_init, initargs=(dense_dir, views, options)) as pool:
-        done = pool.imap_unordered(_worker_photometric, todo, chunksize=4)
-        for _ in tqdm(done, total=len(todo), desc="stereo", unit="view", disable=hide, leave=False):
-            pass
-        done = pool.imap_unordered(_worker_geometric, range(len(views)), chunksize=4)
-        pairs = list(tqdm(done, total=len(views), desc="consistency", unit="view", disable=hide, leave=False))
+    try:
+        with ProcessPoolExecutor(workers, mp_context=context, initializer=_worker_init,
+                                 initargs=(dense_dir, views, options)) as pool:  # fmt: skip
+            done = pool.map(_worker_photometric, todo, chunksize=4)
+            for _ in tqdm(done, total=len(todo), desc="stereo", unit="view", disable=hide, leave=False):
+                pass
+            done = pool.map(_worker_geometric, range(len(views)), chunksize=4)
+            pairs = list(tqdm(done, total=len(views), desc="consistency", unit="view", disable=hide, leave=False))
+    except BrokenProcessPool:
+        raise DebrisTwinError(
+            f"{dense_dir}: a stereo worker process stopped (killed for memory, or it could not start: a script "
+            "that calls reconstruct must do so under `if __name__ == '__main__':`); the finished views are "
+            "kept, rerun to resume, with fewer --workers if memory is short"
+        ) from None
     by_name = dict(pairs)
     return {v.name: by_name[v.name] for v in views}

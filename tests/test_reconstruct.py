@@ -442,3 +442,22 @@ def test_interrupted_stereo_resumes_per_view(survey):
     assert set(after) == set(mtimes)
     redone = [n for n in after if after[n] != mtimes.get(n)]
     assert redone == [maps[0].name]
+
+
+def test_stereo_workers_that_cannot_start_are_an_error_not_a_hang(survey, tmp_path):
+    """A script that runs the stereo at import time: its spawned workers cannot start. That used to
+    start workers for ever; it must stop with the reason."""
+    import subprocess
+    import sys
+
+    _, work, _ = survey
+    dense = tmp_path / "dense"
+    shutil.copytree(work / "dense", dense, symlinks=True)
+    for path in sorted((dense / "stereo" / "depth_maps").glob("*.photometric.bin"))[:2]:
+        path.unlink()
+    script = tmp_path / "unguarded.py"
+    script.write_text("from debris_twin.mvs import MvsOptions, run_mvs\n"
+                      f"run_mvs({str(dense)!r}, MvsOptions(), workers=2)\n")  # fmt: skip
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
+    assert done.returncode != 0
+    assert "a stereo worker process stopped" in done.stderr and "__main__" in done.stderr
