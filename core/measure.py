@@ -673,10 +673,7 @@ def measure_cloud(
                 remap[k] = len(records)
                 records.append(record)
         point_record[of_class] = remap[point_label]
-    result = _result(records, point_record, xyz, q, plane, params, warnings)
-    result.outline_sigma_m = site.outline_sigma
-    result.scale_sigma = scale
-    return result
+    return _result(records, point_record, xyz, q, plane, params, warnings, site.outline_sigma, scale)
 
 
 def cloud_scale_sigma(cloud: PointCloud, params: MeasureParams, where: str) -> float | None:
@@ -718,6 +715,8 @@ def _result(
     plane: Plane,
     params: MeasureParams,
     warnings: list[str],
+    outline_sigma_m: float,
+    scale_sigma: float | None,
 ) -> MeasureResult:
     # Ids rank objects by volume, largest first, so the table reads top-down.
     order = sorted(range(len(records)), key=lambda i: -records[i]["volume"])
@@ -760,4 +759,4 @@ def _result(
     for obj in objects:
         volume_lut[obj.id] = obj.volume_m3
     volume = np.where(on_object, volume_lut[np.maximum(instance, 0)], 0.0).astype(np.float32)
-    return MeasureResult(objects, instance, volume, plane, params, warnings)
+    return MeasureResult(objects, instance, volume, plane, params, warnings, outline_sigma_m, scale_sigma)

@@ -309,18 +309,31 @@ def segment_folder(
             previous = json.loads(state_path.read_text())
         except ValueError:
             previous = {}
-    resumable = previous.get("run") == run_key
+    # A mask is reused only for the photo it was made from: same run options and the same file
+    # contents. A folder of photos replaced under the same names (a second flight) must not keep the
+    # first flight's masks. Masks made before digests were kept have none and are made again.
+    made_from: dict[str, str] = dict(previous.get("made_from", {})) if previous.get("run") == run_key else {}
+    def save_journal() -> None:
+        side = max(sides, key=sides.get) if sides else previous.get("network_long_side")
+        state = {"run": run_key, "made_from": made_from, "complete": False, "network_long_side": side}
+        with atomic_write(state_path, "w") as handle:
+            json.dump(state, handle, indent=2)
+
     skipped_bad, done, reused = [], 0, 0
     sides: dict[int, int] = {}
     for path in tqdm(images, desc="segment", unit="img", disable=None):
         mask_path = out_dir / f"{path.stem}.png"
         probs_path = out_dir / f"{path.stem}.npz"
-        if resumable and mask_path.is_file() and (not probs or probs_path.is_file()):
+        digest = hashlib.sha1(path.read_bytes()).hexdigest()
+        if made_from.get(path.stem) == digest and mask_path.is_file() and (not probs or probs_path.is_file()):
             reused += 1
             continue
+        made_from.pop(path.stem, None)
         rgb = read_rgb(path)
         if rgb is None:
             skipped_bad.append(path.name)
+            for stale in (mask_path, probs_path):  # made from another photo of that name
+                stale.unlink(missing_ok=True)
             continue
         side = size
         if side is None and ground_sample is not None:
@@ -336,7 +349,9 @@ def segment_folder(
                 np.savez_compressed(handle, probs=p.astype(np.float16), class_ids=model.class_ids)
         with atomic_write(mask_path, "wb") as handle:
             handle.write(encoded.tobytes())
+        made_from[path.stem] = digest
         done += 1
+        save_journal()  # an interrupted run resumes from here
     summary = {
         "run": run_key,
         "model": str(model.path),
@@ -350,6 +365,8 @@ def segment_folder(
         "segmented": done,
         "reused": reused,
         "unreadable": skipped_bad,
+        "made_from": made_from,
+        "complete": True,
     }
     with atomic_write(state_path, "w") as handle:
         json.dump(summary, handle, indent=2)

@@ -1,6 +1,7 @@
 """Inference with onnxruntime on tiny models built here with onnx's helper, and the model contract."""
 
 import json
+import shutil
 from pathlib import Path
 
 import cv2
@@ -181,6 +182,41 @@ def test_cli_writes_masks_and_probabilities_and_resumes(tmp_path, capsys):
     # ground per network pixel its volume calibration assumed (this model states none).
     summary = json.loads((tmp_path / "masks" / "segment.json").read_text())
     assert summary["network_long_side"] == 96 and summary["calibrated_network_pixel_m"] is None
+    # A photo replaced under the same name (a second flight) gets a new mask; the others are kept.
+    shutil.copyfile(images / "0002.jpg", images / "0001.jpg")
+    assert main(args) == 0
+    assert "segmented 1 images, reused 2" in capsys.readouterr().out
+    assert np.array_equal(cv2.imread(str(tmp_path / "masks" / "0001.png"), cv2.IMREAD_UNCHANGED),
+                          cv2.imread(str(tmp_path / "masks" / "0002.png"), cv2.IMREAD_UNCHANGED))  # fmt: skip
+    # One that no longer reads loses the mask made from the photo it replaced.
+    (images / "0000.jpg").write_bytes(b"broken in transit")
+    assert main(args) == 0
+    assert not (tmp_path / "masks" / "0000.png").exists() and not (tmp_path / "masks" / "0000.npz").exists()
+
+
+def test_an_interrupted_segment_run_resumes_after_the_last_mask(tmp_path, monkeypatch):
+    import debris_twin.segment as segment
+
+    images = tmp_path / "images"
+    images.mkdir()
+    for k in range(4):
+        cv2.imwrite(str(images / f"{k:04d}.png"), cv2.cvtColor(np.roll(_blocks(), 16 * k, axis=1), cv2.COLOR_RGB2BGR))
+    model = load_segmenter(_linear_model(tmp_path, metadata={**IDENTITY_META, "input_size": 96}), CLASSES)
+    real, calls = segment.segment_image, []
+
+    def stops_at_the_third(*a, **k):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    monkeypatch.setattr(segment, "segment_image", stops_at_the_third)
+    with pytest.raises(KeyboardInterrupt):
+        segment_folder(images, tmp_path / "m", model)
+    monkeypatch.setattr(segment, "segment_image", real)
+    summary = segment_folder(images, tmp_path / "m", model)
+    assert (summary["segmented"], summary["reused"]) == (2, 2)
+    assert summary["complete"] and sorted(summary["made_from"]) == ["0000", "0001", "0002", "0003"]
 
 
 def test_ground_sample_sets_the_scale_the_volume_calibration_was_fitted_at(tmp_path, capsys):
