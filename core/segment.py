@@ -313,6 +313,7 @@ def segment_folder(
     # contents. A folder of photos replaced under the same names (a second flight) must not keep the
     # first flight's masks. Masks made before digests were kept have none and are made again.
     made_from: dict[str, str] = dict(previous.get("made_from", {})) if previous.get("run") == run_key else {}
+
     def save_journal() -> None:
         side = max(sides, key=sides.get) if sides else previous.get("network_long_side")
         state = {"run": run_key, "made_from": made_from, "complete": False, "network_long_side": side}
