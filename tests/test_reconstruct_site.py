@@ -119,8 +119,10 @@ def test_dense_points_on_true_surfaces(site):
     assert near.mean() > 0.95
     assert np.median(dist[near]) < GSD, np.median(dist[near])
     assert np.median(dist[on_debris]) < 2 * GSD, np.median(dist[on_debris])
-    # Coverage of the debris surfaces the views see (measured 83 % within 2 GSD, 92 % within 10 cm; what
-    # is missing is mostly the walls of the portable toilets, which a fronto-parallel sweep matches badly).
+    # Coverage of the debris surfaces the views see (measured 84 % within 2 GSD, 91 % within 10 cm). What
+    # is missing is mostly the two portable toilets (137 of the 211 true points not covered): their walls
+    # are 5 and 20 % covered, uniform plastic whose only texture at 2 samples a pixel is render noise, and
+    # one stands at the site's corner in 4 views. The other debris is 93 % covered.
     dq, _ = cKDTree(P).query(Q[cls > 0])
     assert np.mean(dq < 2 * GSD) > 0.75, np.mean(dq < 2 * GSD)
     assert np.mean(dq < 0.10) > 0.88, np.mean(dq < 0.10)
