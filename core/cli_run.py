@@ -7,7 +7,9 @@ its outputs are still as it left them; a stage that runs makes every later one r
 Reconstruct and segment also resume inside themselves. The keys hold no paths and no times, so a
 work folder moved or copied elsewhere (with its images, or a copy of them) resumes where it was.
 run.json records options, versions, per-stage times and peak memory and the checksums of the
-input images.
+input images. A work folder that `import-reconstruction` filled keeps that reconstruction: the run
+starts at segment, refuses reconstruct's options, and runs the later stages again whenever what was
+imported changes.
 """
 
 from __future__ import annotations
@@ -199,6 +201,17 @@ def _ground_sample(work: Path) -> float | None:
     return sample[0] if sample else None
 
 
+def _imported(work: Path) -> dict | None:
+    """What import-reconstruction brought into WORKDIR (its record in reconstruction.json), None when the
+    reconstruction there is the project's own or there is none yet."""
+    path = work / "reconstruction.json"
+    try:
+        imported = json.loads(path.read_text()).get("imported") if path.is_file() else None
+    except (OSError, ValueError, AttributeError):
+        return None  # unreadable: reconstruct makes a new one
+    return imported if isinstance(imported, dict) else None
+
+
 def run(args: argparse.Namespace) -> int:
     from .cli import main as stage_main
 
@@ -219,11 +232,25 @@ def run(args: argparse.Namespace) -> int:
     masks = args.truth_labels or work / "masks"
 
     reconstruct = ["reconstruct", str(args.images), "-o", str(work)]
-    for flag, value in (("--geo", args.geo), ("--gcp", args.gcp), ("--max-image-size", args.max_image_size),
-                        ("--dense-size", args.dense_size), ("--mapper", args.mapper),
-                        ("--workers", args.workers)):  # fmt: skip
+    reconstruct_options = (("--geo", args.geo), ("--gcp", args.gcp), ("--max-image-size", args.max_image_size),
+                           ("--dense-size", args.dense_size), ("--mapper", args.mapper), ("--workers", args.workers))
+    for flag, value in reconstruct_options:
         if value is not None:
             reconstruct += [flag, str(value)]
+    imported = _imported(work)
+    if imported is not None:
+        # The user's own reconstruction (OpenDroneMap, Metashape, COLMAP) is the input here: running
+        # reconstruct would replace it with ours without a word.
+        given = [flag for flag, value in reconstruct_options if value is not None]
+        if given:
+            raise InputError(f"{work / 'reconstruction.json'}: this work folder holds a reconstruction brought in by "
+                             f"import-reconstruction, and {' and '.join(given)} (reconstruct's options) would be "
+                             "ignored; leave them out, give them to import-reconstruction, or run in a new work "
+                             "folder")  # fmt: skip
+        if not (work / "dense" / "fused.ply").is_file() or not (work / "sparse").is_dir():
+            raise InputError(f"{work / 'dense' / 'fused.ply'}: the reconstruction imported here has no dense cloud "
+                             "(or its sparse/ is gone); import it again with --cloud DENSE.ply|.las|.laz, or run in "
+                             "a new work folder to reconstruct from the images")  # fmt: skip
     segment_size = ["--size", str(args.segment_size)] if isinstance(args.segment_size, int) else []
     stages: list[tuple[str, list[str] | None, list[Path]]] = [
         ("reconstruct", reconstruct, [args.images] + [p for p in (args.geo, args.gcp) if p is not None]),
@@ -251,6 +278,24 @@ def run(args: argparse.Namespace) -> int:
     for number, (name, command, inputs) in enumerate(stages, start=1):
         if command is None:
             continue
+        outputs = OUTPUTS[name](work, masks)
+        if name == "reconstruct" and imported is not None:
+            # Its key is what was imported: importing again (another cloud) makes the later stages run.
+            signature = _signature("imported", _stamp(outputs + [work / "reconstruction.json"], digests))
+            record = done.get(name)
+            if isinstance(record, dict) and record.get("key") == signature:
+                print(f"[{number}/{len(stages)}] {name}: up to date (imported)", flush=True)
+                continue
+            for later, *_ in stages[number - 1 :]:
+                done.pop(later, None)
+            print(f"[{number}/{len(stages)}] {name}: the reconstruction imported from {imported.get('model')} "
+                  "is used as it is", flush=True)  # fmt: skip
+            timings[name] = 0.0
+            done[name] = {"key": signature, "outputs": _signature(_stamp(outputs, digests)), "imported": True}
+            state.update(stages=done, timings=timings, input_digests=digests)
+            with atomic_write(state_path, "w") as handle:
+                json.dump(state, handle, indent=2)
+            continue
         if name == "segment" and args.segment_size == "auto":
             # Known only once the reconstruction has run; the key holds the value, so a rerun of
             # reconstruct that leaves the ground sample alone does not segment again.
@@ -258,7 +303,6 @@ def run(args: argparse.Namespace) -> int:
             command = command + (["--ground-sample", f"{ground:.5f}"] if ground else [])
         signature = _signature(_portable(command, places), _stamp([p for p in inputs if p.exists()], digests),
                                code_digest)
-        outputs = OUTPUTS[name](work, masks)
         record = done.get(name)
         if (isinstance(record, dict) and record.get("key") == signature and all(p.exists() for p in outputs)
                 and record.get("outputs") == _signature(_stamp(outputs, digests))):  # fmt: skip

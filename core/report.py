@@ -148,6 +148,16 @@ def _survey_items(workdir: Path, meta: dict) -> list[str]:
             shown = "; ".join(f"{html.escape(str(n))} ({html.escape(str(why))})" for n, why in listed)
             text += f" Left out: {shown}{' ...' if len(rejected) > 5 else ''}."
         items.append(text)
+    if isinstance(imported := recon.get("imported"), dict):
+        # Only the names: the report is forwarded, and the folders are the sender's.
+        def tail(path: object) -> str:
+            return html.escape("/".join(Path(str(path)).parts[-2:]))
+
+        made = f"the model {tail(imported.get('model'))}"
+        if imported.get("cloud"):
+            made += f" and the dense cloud {tail(imported['cloud'])}"
+        items.append(f"Reconstruction: made by another tool and imported ({made}); its geometry, and so the "
+                     "volumes' accuracy, are that tool's.")  # fmt: skip
     sample = ground_sample(georef)
     if sample:
         per_pixel, image_size = sample
@@ -160,6 +170,10 @@ def _survey_items(workdir: Path, meta: dict) -> list[str]:
     elif source == "gcp" and rms is not None:
         items.append(f"Placed by {len(georef.get('points') or {})} ground control points, fitting within {rms:.3f} m "
                      "RMS.")  # fmt: skip
+    elif isinstance(source, str) and source.startswith("EPSG:"):
+        items.append(f"Placed in {html.escape(source)}, the projected coordinate system the imported model was in.")
+    elif source == "cloud geo origin":
+        items.append("Placed where the imported cloud's own geographic origin puts it.")
     elif source == "scale_from":
         items.append("Scaled from the one distance given (--scale-from): no geographic position; its accuracy is "
                      "that of the distance.")  # fmt: skip

@@ -97,3 +97,23 @@ def test_report_says_how_good_the_survey_is(tmp_path):
     page = (out / "report.html").read_text()
     assert "carries &plusmn; 2.8 % that moves them all together (part of each object&rsquo;s &plusmn;)" in page
     assert "did not see and the scale." in page
+
+
+def test_report_says_an_imported_reconstruction_is_another_tools(tmp_path):
+    import json
+
+    shutil.copy(ROOT / "scenes" / "demo_labelled.ply", tmp_path / "c.ply")
+    out = tmp_path / "out"
+    assert main(["measure", str(tmp_path / "c.ply"), "-o", str(out)]) == 0
+    assert main(["risk", str(out)]) == 0
+    recon = {"imported": {"model": "/home/surveyor/jobs/odm_site/opensfm_colmap", "cloud": None},
+             "registered": ["a.jpg", "b.jpg"], "georef": {"source": "EPSG:32615"}}  # fmt: skip
+    (out / "reconstruction.json").write_text(json.dumps(recon))
+    assert main(["report", str(out)]) == 0
+    survey = (out / "report.html").read_text().split("How good the survey is")[1].split("</ul>")[0]
+    assert "imported (the model odm_site/opensfm_colmap)" in survey and "/home/surveyor" not in survey
+    assert "Placed in EPSG:32615" in survey
+    recon["imported"]["cloud"] = "/home/surveyor/jobs/odm_site/odm_georeferenced_model.laz"
+    (out / "reconstruction.json").write_text(json.dumps(recon))
+    assert main(["report", str(out)]) == 0
+    assert "and the dense cloud odm_site/odm_georeferenced_model.laz" in (out / "report.html").read_text()

@@ -216,6 +216,57 @@ def test_stages_rerun_on_new_code_and_on_changed_outputs(tmp_path, monkeypatch):
     assert rerun() == everything
 
 
+def test_run_keeps_an_imported_reconstruction(tmp_path, monkeypatch):
+    """A site brought in by import-reconstruction enters at segment: run must not replace the user's own
+    reconstruction with a new one, must say so, and must chain on what was imported."""
+    import debris_twin.cli as cli
+    import debris_twin.cli_run as cli_run
+    from debris_twin.errors import InputError
+
+    work, labels = tmp_path / "w", DEMO / "truth" / "labels"
+    (work / "sparse").mkdir(parents=True)
+    (work / "sparse" / "images.bin").write_bytes(b"their model")
+    (work / "dense").mkdir()
+    (work / "dense" / "fused.ply").write_bytes(b"their cloud")
+    recon = {"imported": {"model": "/data/odm/opensfm", "cloud": "/data/odm/model.laz"}, "georef": {}}
+    (work / "reconstruction.json").write_text(json.dumps(recon))
+    calls = []
+
+    def stage(argv):
+        calls.append(argv[0])
+        for path in cli_run.OUTPUTS[argv[0]](work, labels):
+            path.parent.mkdir(parents=True, exist_ok=True)
+            if path.suffix:
+                path.write_text(argv[0])
+            else:
+                path.mkdir(exist_ok=True)
+        return 0
+
+    monkeypatch.setattr(cli, "main", stage)
+    parse = cli.build_parser().parse_args
+
+    def rerun(*extra):
+        calls.clear()
+        args = parse(["run", str(DEMO / "images"), "-o", str(work), "--truth-labels", str(labels), "--no-render",
+                      *extra])  # fmt: skip
+        assert args.func(args) == 0
+        return list(calls)
+
+    after = ["project", "measure", "risk", "export", "report"]
+    assert rerun() == after and rerun() == []
+    assert (work / "dense" / "fused.ply").read_bytes() == b"their cloud"
+    state = json.loads((work / "run.json").read_text())
+    assert state["stages"]["reconstruct"]["imported"] and state["timings"]["reconstruct"] == 0.0
+    (work / "dense" / "fused.ply").write_bytes(b"their denser cloud")  # imported again
+    assert rerun() == after
+    with pytest.raises(InputError, match=r"reconstruction.json: .*import-reconstruction, and --gcp "):
+        rerun("--gcp", str(tmp_path / "gcp_list.txt"))
+    (work / "dense" / "fused.ply").unlink()
+    with pytest.raises(InputError, match=r"fused.ply: the reconstruction imported here has no dense cloud"):
+        rerun()
+    assert calls == []
+
+
 def test_run_passes_the_segment_size_on_and_checks_it_first(tmp_path, monkeypatch):
     import debris_twin.cli as cli
     from debris_twin.errors import InputError
