@@ -5,12 +5,14 @@ WORKDIR/sparse/ (binary COLMAP model, + geo_origin.json), WORKDIR/dense/fused.pl
 red green blue uchar when the input has colour, geographic origin) and WORKDIR/reconstruction.json.
 
 The frame, in order of precedence:
-1. `--gcp`, `--geo`, or `--images` whose EXIF has GPS: the model (and cloud, assumed in the model's
-   frame, as COLMAP's fused.ply is) is aligned to local ENU metres like a fresh reconstruction;
+1. `--gcp`, `--geo`, or `--images` whose EXIF has GPS: the model (and cloud, in the model's frame, as
+   COLMAP's fused.ply is) is aligned to local ENU metres like a fresh reconstruction;
 2. `--epsg N`, or a LAS/LAZ cloud that names its CRS: model and cloud are already in that projected
    CRS (an OpenDroneMap or Metashape export); they are shifted by a round offset, kept in the origin;
 3. a PLY cloud with a debris_twin_geo origin: kept as it is;
 4. nothing: the result is marked unscaled, unless `--scale-from` gives a distance.
+In every case the cloud must lie on the model's sparse points (`check_cloud_on_model`): one in another
+frame stops the import with a message, instead of being labelled through cameras that do not see it.
 """
 
 from __future__ import annotations
@@ -72,6 +74,37 @@ def _read_cloud(path: Path, epsg: int | None) -> PointCloud:
     return PointCloud(make_points(cloud.xyz, **fields), cloud.geo, dict(cloud.meta))
 
 
+# The model's sparse points must lie on the cloud: a median distance from them to it over this share of
+# the model's extent means the two are in different frames (metres apart), not a noisy cloud.
+MAX_SPARSE_OFF_CLOUD = 0.01
+
+
+def check_cloud_on_model(rec, cloud_xyz: np.ndarray, where: Path) -> None:  # noqa: ANN001 (pycolmap)
+    """One-line InputError when the cloud does not lie where the model's sparse points are.
+
+    The stages after this one see the cloud through the model's cameras, so a cloud in another frame
+    (an OpenDroneMap LAZ in UTM beside a model in its local frame) would be labelled wrongly without a
+    word. Models without 3D points cannot be checked.
+    """
+    from scipy.spatial import cKDTree
+
+    sparse = np.array([p.xyz for p in rec.points3D.values()], dtype=np.float64).reshape(-1, 3)
+    if len(sparse) < 10:
+        return
+    if len(sparse) > 20000:
+        sparse = sparse[np.random.default_rng(0).choice(len(sparse), 20000, replace=False)]
+    lo, hi = np.percentile(sparse, [5, 95], axis=0)
+    extent = float(np.linalg.norm(hi - lo))
+    step = max(1, len(cloud_xyz) // 2_000_000)  # every point is not needed to see a frame apart
+    distance, _ = cKDTree(cloud_xyz[::step]).query(sparse, workers=-1)
+    off = float(np.median(distance))
+    if off > MAX_SPARSE_OFF_CLOUD * extent:
+        raise InputError(f"{where}: the cloud is not in the model's frame: the model's sparse points lie a median "
+                         f"{off:.2f} units from it, over {MAX_SPARSE_OFF_CLOUD:.0%} of the model's "
+                         f"{extent:.1f}; export the cloud in the model's coordinates (as COLMAP's fused.ply is), "
+                         "or model and cloud in one projected CRS (then --epsg N)")  # fmt: skip
+
+
 def import_reconstruction(
     colmap_dir: str | os.PathLike[str],
     workdir: str | os.PathLike[str],
@@ -100,6 +133,10 @@ def import_reconstruction(
     dense = _read_cloud(Path(cloud), epsg) if cloud is not None else None
     if dense is not None and len(dense) == 0:
         raise InputError(f"{cloud}: the cloud has no points")
+    if dense is not None:
+        # A LAS cloud was read around a round offset; in the file it is where the model should be too.
+        in_file = dense.xyz + np.asarray(dense.geo.offset) if dense.geo and dense.geo.offset else dense.xyz
+        check_cloud_on_model(rec, in_file, Path(cloud))
     infos = {}
     if images is not None:
         good, _ = scan_images(images)
@@ -159,7 +196,10 @@ def import_reconstruction(
             sim = Similarity.identity()  # already shifted above
     n_points = None
     if dense is not None:
-        xyz = sim.apply(dense.xyz) if info.get("source") not in ("cloud geo origin",) else dense.xyz
+        if gcp or has_gps:
+            xyz = sim.apply(in_file)  # the model's similarity, so the cloud in the model's frame as it was
+        else:
+            xyz = sim.apply(dense.xyz) if info.get("source") != "cloud geo origin" else dense.xyz
         fields = {c: dense.points[c] for c in ("red", "green", "blue") if dense.has(c)}
         meta = {"stage": "import-reconstruction", "unscaled": unscaled, "georef": info.get("source"),
                 "scale_sigma": info.get("scale_sigma")}  # fmt: skip

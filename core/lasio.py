@@ -63,10 +63,14 @@ def read_las(
 
 
 def las_to_cloud(path: str | os.PathLike[str], epsg: int | None = None) -> PointCloud:
-    """A LAS/LAZ cloud as local metres around a round offset, with GeoOrigin(epsg, offset)."""
+    """A LAS/LAZ cloud as local metres around a round offset, with GeoOrigin(epsg, offset); without a CRS,
+    as the file has it and no origin."""
     xyz, colours, code = read_las(path, epsg)
     if len(xyz) == 0:
         raise InputError(f"{path}: the cloud has no points")
+    if code is None:
+        # No CRS to keep an offset in: the coordinates stay the file's (a model's own frame, say).
+        return PointCloud(make_points(xyz, **colours), None, {})
     offset = np.round(xyz.mean(axis=0))
-    geo = GeoOrigin(epsg=code, offset=tuple(float(v) for v in offset)) if code is not None else None
+    geo = GeoOrigin(epsg=code, offset=tuple(float(v) for v in offset))
     return PointCloud(make_points(xyz - offset, **colours), geo, {})

@@ -252,10 +252,93 @@ def test_import_reconstruction_georeferences_a_model(survey, tmp_path):
     # Nothing to place it by (a plain COLMAP fused.ply in the model frame): unscaled, which measure refuses.
     plain = read_ply(work / "dense" / "fused.ply")
     write_ply(tmp_path / "plain.ply", PointCloud(plain.points, None, {}))
-    code = _main(["import-reconstruction", str(work / "sfm"), "--cloud", str(tmp_path / "plain.ply"),
+    code = _main(["import-reconstruction", str(work / "sparse"), "--cloud", str(tmp_path / "plain.ply"),
                   "-o", str(tmp_path / "imp3")])  # fmt: skip
     assert code == 0
     assert read_ply(tmp_path / "imp3" / "dense" / "fused.ply").meta["unscaled"] is True
+
+
+def _centres(model: Path) -> dict[str, np.ndarray]:
+    from debris_twin.cameras import read_model
+
+    return {v.name: v.center for v in read_model(model)}
+
+
+def test_import_places_a_cloud_in_the_models_frame_with_the_model(survey, tmp_path):
+    """The SfM model and a cloud in its frame (COLMAP's own fused.ply, as PLY or as LAS without a CRS), placed
+    by the photos' GPS: the cloud must land where reconstruct put the same points."""
+    import laspy
+
+    from debris_twin.georef import umeyama
+
+    images, work, result = survey
+    sfm, aligned = _centres(work / "sfm"), _centres(work / "sparse")
+    names = sorted(aligned)
+    to_sfm = umeyama(np.array([aligned[n] for n in names]), np.array([sfm[n] for n in names]))
+    ours = read_ply(work / "dense" / "fused.ply")
+    in_sfm = to_sfm.apply(ours.xyz)
+    write_ply(tmp_path / "colmap.ply", PointCloud(ours.points.copy(), None, {}))
+    moved = read_ply(tmp_path / "colmap.ply")
+    moved.points["x"], moved.points["y"], moved.points["z"] = in_sfm.T
+    write_ply(tmp_path / "colmap.ply", moved)
+    header = laspy.LasHeader(point_format=3, version="1.4")
+    header.offsets, header.scales = np.floor(in_sfm.min(axis=0)), np.array([1e-4, 1e-4, 1e-4])
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = in_sfm.T
+    las.write(str(tmp_path / "colmap.las"))
+    frame = LocalFrame.from_geo_origin(result.geo)
+    for cloud in ("colmap.ply", "colmap.las"):
+        out = tmp_path / f"imp_{cloud}"
+        code = _main(["import-reconstruction", str(work / "sfm"), "--cloud", str(tmp_path / cloud), "--images",
+                      str(images), "-o", str(out)])  # fmt: skip
+        assert code == 0, cloud
+        placed = read_ply(out / "dense" / "fused.ply")
+        expected = LocalFrame.from_geo_origin(placed.geo).enu_from_geodetic(*frame.geodetic_from_enu(ours.xyz))
+        err = np.linalg.norm(placed.xyz - expected, axis=1)
+        assert len(placed) == len(ours) and np.percentile(err, 99) < 0.01, (cloud, np.percentile(err, 99))
+
+
+def test_import_of_a_projected_model_and_cloud_and_of_a_cloud_in_another_frame(survey, tmp_path, capsys):
+    """An OpenDroneMap/Metashape-style export: model and LAZ in UTM 15N (the LAZ names its CRS). The same LAZ
+    beside the SfM model, which is in a frame of its own, is refused: labelled through cameras that do not
+    see it, every point would get a wrong class."""
+    from debris_twin.export import write_las
+    from debris_twin.georef import umeyama
+    from debris_twin.lasio import read_las
+    from debris_twin.tables import load_classes
+
+    images, work, result = survey
+    ours = read_ply(work / "dense" / "fused.ply")
+    labelled = ours.with_fields(**{"class": np.zeros(len(ours), np.uint8)})
+    write_las(tmp_path / "site.laz", labelled, load_classes(None))
+    utm, _, epsg = read_las(tmp_path / "site.laz")
+    assert epsg == 32615
+    sample = np.random.default_rng(1).choice(len(ours), 5000, replace=False)
+    to_utm = umeyama(ours.xyz[sample], utm[sample])
+    assert np.abs(to_utm.apply(ours.xyz[sample]) - utm[sample]).max() < 0.01  # UTM is a similarity of ENU here
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(work / "sparse"))
+    rec.transform(to_utm.to_pycolmap())
+    (tmp_path / "utm_model").mkdir()
+    rec.write(str(tmp_path / "utm_model"))
+    out = tmp_path / "imp"
+    assert _main(["import-reconstruction", str(tmp_path / "utm_model"), "--cloud", str(tmp_path / "site.laz"),
+                  "-o", str(out)]) == 0  # fmt: skip
+    report = json.loads((out / "reconstruction.json").read_text())
+    assert report["georef"]["source"] == "EPSG:32615" and report["unscaled"] is False
+    placed = read_ply(out / "dense" / "fused.ply")
+    offset = np.array(placed.geo.offset)
+    assert placed.geo.epsg == 32615 and np.abs(placed.xyz + offset - utm).max() < 1e-6
+    centres, truth = _centres(out / "sparse"), _centres(work / "sparse")
+    for name, c in truth.items():
+        assert np.linalg.norm(centres[name] + offset - to_utm.apply(c[None])[0]) < 1e-3, name
+    capsys.readouterr()
+    assert _main(["import-reconstruction", str(work / "sfm"), "--cloud", str(tmp_path / "site.laz"),
+                  "-o", str(tmp_path / "wrong")]) == 2  # fmt: skip
+    err = capsys.readouterr().err
+    assert "site.laz: the cloud is not in the model's frame" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "wrong").exists()
 
 
 # --- Without GPS ----------------------------------------------------------------------------------
