@@ -90,6 +90,22 @@ def stated_error_coverage(objects: list[dict], min_volume_m3: float = 0.1) -> di
             "within_2_sigma": float(np.mean(z <= 2.0))}  # fmt: skip
 
 
+def _check_rendered(sitedir: Path) -> None:
+    """A site whose render was interrupted has its truth for every object but photos of only part of the
+    site: a run on it would be judged against objects no photo shows (all "missed")."""
+    record_path = sitedir / "truth" / "site.json"
+    if not record_path.is_file():
+        return  # a site made by hand, or by an older renderer: nothing says it is partial
+    try:
+        record = json.loads(record_path.read_text())
+    except ValueError:
+        raise InputError(f"{record_path}: not valid JSON") from None
+    if isinstance(record, dict) and "shots" in record and record.get("complete") is not True:
+        photos = len(list((sitedir / "images").glob("*.jpg")))
+        raise InputError(f"{sitedir}: the site's render is not finished ({photos} of {record.get('images', '?')} "
+                         "photos); run scripts/make_site.py on it again to finish it, then compare")  # fmt: skip
+
+
 def evaluate(workdir: str | os.PathLike[str], sitedir: str | os.PathLike[str], classes: ClassTable | None = None,
              match_m: float = 1.5) -> dict:  # fmt: skip
     workdir, sitedir = Path(workdir), Path(sitedir)
@@ -97,6 +113,7 @@ def evaluate(workdir: str | os.PathLike[str], sitedir: str | os.PathLike[str], c
     truth_path = sitedir / "truth" / "objects.json"
     if not truth_path.is_file():
         raise InputError(f"{truth_path}: no such file (not a synthetic site)")
+    _check_rendered(sitedir)
     truth = json.loads(truth_path.read_text())
     site_geo = GeoOrigin(**truth["geo_origin"])
     rows = read_table(workdir / "debris.csv")

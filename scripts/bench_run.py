@@ -30,6 +30,14 @@ ROOT = Path(__file__).resolve().parents[1]
 PAPER_MIN = {"reconstruct": 14, "segment": 2, "depth maps": 9, "project": 16}
 
 
+def _rendered(site: Path) -> bool:
+    """Whether every view of the site is rendered (make_site marks its record complete at the end)."""
+    try:
+        return json.loads((site / "truth" / "site.json").read_text()).get("complete") is True
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--spec", type=Path, default=ROOT / "scenes" / "case_study.toml")
@@ -41,7 +49,7 @@ def main() -> int:
     site = args.site or ROOT / "out" / args.spec.stem
     work = args.workdir or site.parent / f"{site.name}_run{'_truth' if args.truth_labels else ''}"
     out: dict = {"spec": str(args.spec), "site": str(site), "workdir": str(work)}
-    if not (site / "truth" / "objects.json").is_file():
+    if not _rendered(site):  # objects.json is written first: an interrupted render has it too
         began = time.perf_counter()
         code = subprocess.run([sys.executable, str(ROOT / "scripts" / "make_site.py"), str(args.spec), "-o",
                                str(site)]).returncode  # fmt: skip

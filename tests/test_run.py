@@ -315,3 +315,26 @@ def test_run_segments_at_the_scale_of_the_models_calibration_by_default(tmp_path
     assert "--ground-sample" not in segment and "--size" not in segment
     unscaled["value"] = True  # no metric ground sample: the model's own size
     assert "--ground-sample" not in segment_call()
+
+
+def test_evaluate_refuses_a_site_whose_render_was_interrupted(run_dir, tmp_path, capsys):
+    work, _ = run_dir
+    site = tmp_path / "site"
+    (site / "truth").mkdir(parents=True)
+    (site / "images").mkdir()
+    record = json.loads((DEMO / "truth" / "site.json").read_text())
+    (site / "truth" / "objects.json").write_bytes((DEMO / "truth" / "objects.json").read_bytes())
+    for name in sorted(p.name for p in (DEMO / "images").glob("*.jpg"))[:12]:  # stopped after 12 of 30 photos
+        (site / "images" / name).write_bytes((DEMO / "images" / name).read_bytes())
+    del record["complete"]  # as make_site leaves it until the last view is done
+    (site / "truth" / "site.json").write_text(json.dumps(record))
+    before = (work / "evaluation.json").read_bytes() if (work / "evaluation.json").is_file() else None
+    capsys.readouterr()
+    assert main(["evaluate", str(work), str(site)]) == 2
+    err = capsys.readouterr().err
+    assert "the site's render is not finished (12 of 30 photos)" in err
+    after = (work / "evaluation.json").read_bytes() if (work / "evaluation.json").is_file() else None
+    assert after == before  # the run's last evaluation is left as it was
+    record["complete"] = True
+    (site / "truth" / "site.json").write_text(json.dumps(record))
+    assert main(["evaluate", str(work), str(site)]) == 0
