@@ -417,7 +417,7 @@ def _plan_cover(
     offsets = (np.arange(SUBSAMPLES) - (SUBSAMPLES - 1) / 2) * gs / SUBSAMPLES
     sx = (ox[:, None, None] + offsets[None, None, :]).repeat(SUBSAMPLES, axis=1)
     sy = (oy[:, None, None] + offsets[None, :, None]).repeat(SUBSAMPLES, axis=2)
-    sample_class = classify(np.column_stack([sx.ravel(), sy.ravel()])).reshape(len(o_rows), -1)
+    sample_class = classify(np.column_stack([sx.ravel(), sy.ravel()])).reshape(len(o_rows), SUBSAMPLES * SUBSAMPLES)
     return _PlanCover(centre_class, plan_points, (o_rows, o_cols), sample_class)
 
 

@@ -111,14 +111,15 @@ def _labels_text(workdir: Path, run_info: dict, classes: ClassTable) -> str:
     summary_path = workdir / "masks" / "segment.json"
     summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
     accuracy = summary.get("model_accuracy")
-    name = html.escape(str(summary.get("model_version") or labels.removeprefix("network ") or "a network"))
+    known = summary.get("model_version") or labels.removeprefix("network ")
+    name = f"the segmentation network {html.escape(str(known))}" if known else "a segmentation network"
     if not accuracy:
-        return (f"Labels: the segmentation network {name}, whose accuracy this run cannot state (its model file "
-                "gives none). Check the list against the site.")  # fmt: skip
+        return (f"Labels: {name}, whose accuracy this run cannot state (its model file gives none). Check the list "
+                "against the site.")  # fmt: skip
     per_class = sorted(accuracy.get("iou", {}).items(), key=lambda kv: kv[1])
     weakest = [f"{html.escape(classes.by_name(n).label)} {v:.2f}" for n, v in per_class
                if n in {c.name for c in classes.debris}][:2]  # fmt: skip
-    return (f"Labels: the segmentation network {name}. On held-out synthetic sites it scores a mean IoU of "
+    return (f"Labels: {name}. On held-out synthetic sites it scores a mean IoU of "
             f"{accuracy['miou_debris']:.2f} over the debris classes (1 is perfect), weakest on "
             f"{' and '.join(weakest)}: objects of those classes may be missed, split or invented. Fusing the labels "
             "of every view that sees a point makes the 3D labels better than this, but walk the site with the "
@@ -250,6 +251,12 @@ def write_report(workdir: str | os.PathLike[str], out: str | os.PathLike[str] | 
                      "<figcaption>The site, debris coloured by class.</figcaption></figure>")  # fmt: skip
 
     parts.append("<h2 class='first'>What to secure or remove, in order</h2>")
+    if not rows:
+        # A clean survey is a result too, but not a clearance: say what it can and cannot vouch for.
+        parts.append("<div class='box'><b>No loose debris of the classes this tool knows (plywood, metal girders, "
+                     "PVC and steel pipes, portable toilets) was found in what the photos show.</b> That is not a "
+                     "clearance: debris under other objects, inside buildings or under trees, and other kinds of "
+                     "loose material, are not looked for. Walk the site before the storm.</div>")  # fmt: skip
     parts.append("<p>Ranked by the lowest hurricane category at which the object becomes airborne, then by its "
                  "kinetic energy at category 3. Tie down, weigh down, bring inside or remove.</p>")  # fmt: skip
     parts.append("<table><tr><th>rank</th><th>id</th><th class='l'>what</th><th class='l'>where (local m)</th>"

@@ -117,3 +117,24 @@ def test_report_says_an_imported_reconstruction_is_another_tools(tmp_path):
     (out / "reconstruction.json").write_text(json.dumps(recon))
     assert main(["report", str(out)]) == 0
     assert "and the dense cloud odm_site/odm_georeferenced_model.laz" in (out / "report.html").read_text()
+
+
+def test_a_site_without_debris_gives_an_empty_list_and_says_so(tmp_path):
+    """A clean survey is a common, good outcome: every stage after projection must take it (measure used to
+    stop with a traceback when no cell held debris), and the report must say what it does not vouch for."""
+    import json
+
+    cloud = read_ply(ROOT / "scenes" / "demo_labelled.ply")
+    cloud.points["class"][:] = 0
+    from debris_twin.plyio import write_ply
+
+    write_ply(tmp_path / "clean.ply", cloud)
+    out = tmp_path / "out"
+    assert main(["measure", str(tmp_path / "clean.ply"), "-o", str(out)]) == 0
+    assert read_table(out / "debris.csv") == []
+    assert main(["risk", str(out)]) == 0 and main(["export", str(out)]) == 0
+    assert json.loads((out / "objects.geojson").read_text())["features"] == []
+    assert main(["report", str(out)]) == 0
+    page = (out / "report.html").read_text()
+    assert "No loose debris of the classes this tool knows" in page and "That is not a clearance" in page
+    assert "0 loose objects found" in page
