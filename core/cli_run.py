@@ -9,7 +9,7 @@ work folder moved or copied elsewhere (with its images, or a copy of them) resum
 run.json records options, versions, per-stage times and peak memory and the checksums of the
 input images. A work folder that `import-reconstruction` filled keeps that reconstruction: the run
 starts at segment, refuses reconstruct's options, and runs the later stages again whenever what was
-imported changes.
+imported changes. One run at a time in a work folder: a second is refused (`_lock_workdir`).
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import IO
 
 from . import __version__
 from .atomic import atomic_write
@@ -201,6 +202,29 @@ def _ground_sample(work: Path) -> float | None:
     return sample[0] if sample else None
 
 
+def _lock_workdir(work: Path) -> IO[str]:
+    """An exclusive lock on WORKDIR/.run.lock. Two runs in one folder would rewrite each other's files and
+    run.json under each other; the second one is refused instead. The system drops the lock when the
+    process ends, killed or not, so a stale lock file never blocks a rerun."""
+    import fcntl
+    import os
+
+    handle = open(work / ".run.lock", "a+")  # noqa: SIM115 (held open for the whole run)
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        handle.seek(0)
+        holder = handle.read().strip() or "?"
+        handle.close()
+        raise InputError(f"{work}: another debris-twin run is working in this folder (process {holder}); wait for "
+                         "it to finish, or use another work folder") from None  # fmt: skip
+    handle.seek(0)
+    handle.truncate()
+    handle.write(str(os.getpid()))
+    handle.flush()
+    return handle
+
+
 def _imported(work: Path) -> dict | None:
     """What import-reconstruction brought into WORKDIR (its record in reconstruction.json), None when the
     reconstruction there is the project's own or there is none yet."""
@@ -213,6 +237,16 @@ def _imported(work: Path) -> dict | None:
 
 
 def run(args: argparse.Namespace) -> int:
+    list_images(args.images)  # a folder without photos is refused before the work folder is made
+    args.workdir.mkdir(parents=True, exist_ok=True)
+    lock = _lock_workdir(args.workdir)
+    try:
+        return _run(args)
+    finally:
+        lock.close()
+
+
+def _run(args: argparse.Namespace) -> int:
     from .cli import main as stage_main
 
     images = list_images(args.images)

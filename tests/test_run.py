@@ -338,3 +338,36 @@ def test_evaluate_refuses_a_site_whose_render_was_interrupted(run_dir, tmp_path,
     record["complete"] = True
     (site / "truth" / "site.json").write_text(json.dumps(record))
     assert main(["evaluate", str(work), str(site)]) == 0
+
+
+def test_a_second_run_in_the_same_work_folder_is_refused(tmp_path, monkeypatch):
+    import fcntl
+    import subprocess
+    import sys
+
+    import debris_twin.cli as cli
+    from debris_twin.errors import InputError
+
+    work = tmp_path / "w"
+    work.mkdir()
+    calls = []
+    monkeypatch.setattr(cli, "main", lambda argv: calls.append(argv[0]) or 0)
+    args = cli.build_parser().parse_args(["run", str(DEMO / "images"), "-o", str(work), "--truth-labels",
+                                          str(DEMO / "truth" / "labels"), "--no-render"])  # fmt: skip
+    # Another process holds the folder, as a run still going would.
+    holder = subprocess.Popen([sys.executable, "-c", "import fcntl, sys, time\n"
+                               f"f = open({str(work / '.run.lock')!r}, 'a+'); fcntl.flock(f, fcntl.LOCK_EX)\n"
+                               "f.seek(0); f.truncate(); f.write('4242'); f.flush(); print('held', flush=True)\n"
+                               "time.sleep(60)"], stdout=subprocess.PIPE, text=True)  # fmt: skip
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(InputError, match=r"another debris-twin run is working in this folder \(process 4242\)"):
+            args.func(args)
+        assert calls == [] and not (work / "run.json").exists()
+    finally:
+        holder.kill()
+        holder.wait()
+    # The holder was killed without a word: its lock went with it, and the lock file left behind blocks nothing.
+    assert args.func(args) == 0 and calls[0] == "reconstruct"
+    with open(work / ".run.lock") as handle:  # and a finished run lets go of it
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
