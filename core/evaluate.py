@@ -90,6 +90,9 @@ def stated_error_coverage(objects: list[dict], min_volume_m3: float = 0.1) -> di
             "within_2_sigma": float(np.mean(z <= 2.0))}  # fmt: skip
 
 
+MAX_CAMERA_RMS_M = 1.0  # camera centres of a run of the site, against its true ones after a similarity
+
+
 def _check_rendered(sitedir: Path) -> None:
     """A site whose render was interrupted has its truth for every object but photos of only part of the
     site: a run on it would be judged against objects no photo shows (all "missed")."""
@@ -136,6 +139,13 @@ def evaluate(workdir: str | os.PathLike[str], sitedir: str | os.PathLike[str], c
             src = _to_site(np.array([run_c[n] for n in names]), measured.geo, site_geo, "sparse")
             dst = np.array([true_c[n] for n in names])
             sim = umeyama(src, dst, with_scale=True)
+            # SfM's cameras agree with the true ones to centimetres once the GPS's offset and scale are
+            # taken out; metres mean the run is of another site (or another flight with the same names).
+            rms = float(np.sqrt(np.mean(np.sum((sim.apply(src) - dst) ** 2, axis=1))))
+            if rms > MAX_CAMERA_RMS_M:
+                raise InputError(f"{workdir}: its cameras do not fit {sitedir}'s: {rms:.1f} m RMS over the "
+                                 f"{len(names)} photos of the same names, after the best similarity; is it a run "
+                                 "of this site?")  # fmt: skip
             georef = {"scale_error": float(sim.scale - 1),
                       "camera_offset_m": float(np.median(np.linalg.norm(src - dst, axis=1)))}  # fmt: skip
             if len(rows):

@@ -371,3 +371,24 @@ def test_a_second_run_in_the_same_work_folder_is_refused(tmp_path, monkeypatch):
     assert args.func(args) == 0 and calls[0] == "reconstruct"
     with open(work / ".run.lock") as handle:  # and a finished run lets go of it
         fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+
+
+def test_evaluate_refuses_a_run_of_another_site(run_dir, tmp_path, capsys):
+    """Photos are named 0000.jpg.. on every synthetic site: the cameras, not the names, say whether a run is
+    of this site. Here the site's true poses are dealt out to other names, as a different flight's would."""
+    import shutil
+
+    work, _ = run_dir
+    site = tmp_path / "site"
+    shutil.copytree(DEMO / "truth", site / "truth")
+    images_txt = site / "truth" / "cameras" / "images.txt"
+    lines = images_txt.read_text().splitlines()
+    poses = [i for i, line in enumerate(lines) if line and not line.startswith("#") and line.endswith(".jpg")]
+    names = [lines[i].rsplit(" ", 1)[1] for i in poses]
+    for i, name in zip(poses, names[7:] + names[:7], strict=True):
+        lines[i] = lines[i].rsplit(" ", 1)[0] + " " + name
+    images_txt.write_text("\n".join(lines) + "\n")
+    capsys.readouterr()
+    assert main(["evaluate", str(work), str(site)]) == 2
+    err = capsys.readouterr().err
+    assert "its cameras do not fit" in err and "is it a run of this site?" in err
