@@ -379,7 +379,13 @@ def _match(db: Path, matcher: str, n_images: int) -> dict:
             verified[names[b]] += 1
             n_pairs += 1
     os.replace(tmp, db)
-    return {"matcher": matcher, "verified_pairs": n_pairs, "pairs_per_image": verified}
+    return {"matcher": matcher, "verified_pairs": n_pairs, "pairs_per_image": verified,
+            "best_pair_inliers": int(max(inliers, default=0))}  # fmt: skip
+
+
+# COLMAP's incremental mapper starts from a pair with this many verified matches (init_min_num_inliers;
+# it tries half as many, and a smaller angle, when nothing comes of that).
+MAPPER_INIT_MIN_INLIERS = 100
 
 
 def _map(db: Path, image_dir: Path, out: Path, mapper: str, seed: int, refine_focal: bool) -> dict:
@@ -833,8 +839,15 @@ def reconstruct(images_dir: str | os.PathLike[str], workdir: str | os.PathLike[s
         report["sfm"] = {k: v for k, v in mapping.items() if k not in ("registered", "other_models")}
         save()
         if not registered:
+            why = ""
+            best, needed = match.get("best_pair_inliers"), MAPPER_INIT_MIN_INLIERS
+            if best is not None and best < needed:
+                # The mapper starts from one well-matched pair; say how far the best one is from it.
+                why = (f"; the best-matched pair of photos shares only {best} verified matches, under the {needed} "
+                       "COLMAP's mapper starts from: the photos overlap too little or show too little texture "
+                       "(water, grass); more overlap, or larger photos, give more")  # fmt: skip
             raise InputError(f"{image_dir}: nothing registered: 0 of {len(images)} usable images "
-                             f"({len(rejected_scan)} unreadable, {match['verified_pairs']} verified pairs)")
+                             f"({len(rejected_scan)} unreadable, {match['verified_pairs']} verified pairs){why}")
         sparse = workdir / "sparse"
         georef_key = {"up": k_map, "geo": file_sha1(options.geo), "gcp": file_sha1(options.gcp),
                       "gps": {n: (by_name[n].lat, by_name[n].lon, by_name[n].alt) for n in registered},

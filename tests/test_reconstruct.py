@@ -472,6 +472,24 @@ def test_nothing_registered(tmp_path, capsys):
     assert "nothing registered: 0 of 3" in err or "do not overlap" in err, err
 
 
+def test_nothing_registered_says_how_weak_the_best_match_is(tmp_path, capsys):
+    """Four photos of one flight line over lawn and lake, at half size: pairs verify, but none has the matches
+    the mapper starts from. The message must say so, with the count, not only that nothing registered."""
+    import re
+
+    d = tmp_path / "images"
+    d.mkdir()
+    for name in ("DJI_0018.JPG", "DJI_0019.JPG", "DJI_0020.JPG", "DJI_0021.JPG"):
+        with Image.open(BRIGHTON / "images" / name) as im:
+            im.resize((800, 450)).save(d / name, quality=95, exif=im.info["exif"])
+    code = _main(["reconstruct", str(d), "-o", str(tmp_path / "w"), "--dense", "off", "--no-progress"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1, err
+    found = re.search(r"nothing registered: 0 of 4 .* the best-matched pair of photos shares only (\d+) verified "
+                      r"matches, under the 100", err)  # fmt: skip
+    assert found and 15 <= int(found.group(1)) < 100, err
+
+
 def test_dense_cuda_without_cuda(tmp_path, capsys):
     import pycolmap
 
