@@ -186,7 +186,8 @@ def load_views(dense_dir: str | os.PathLike[str], options: MvsOptions) -> list[D
 def read_gray(path: Path) -> np.ndarray:
     import cv2
 
-    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    # The stored pixels, as the cameras have them: never turned by an EXIF orientation tag.
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE | cv2.IMREAD_IGNORE_ORIENTATION)
     if img is None:
         raise InputError(f"{path}: unreadable undistorted image")
     return img.astype(np.float32) / 255.0

@@ -245,9 +245,12 @@ def list_images(folder: Path) -> list[Path]:
 
 
 def read_rgb(path: Path) -> np.ndarray | None:
+    """The photo's pixels as stored. OpenCV would turn a photo by its EXIF orientation tag; COLMAP's
+    cameras are in the stored pixel grid, and a turned mask would label the cloud through the wrong
+    pixels (silently, for a square photo)."""
     import cv2
 
-    data = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    data = cv2.imread(str(path), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
     if data is None:
         return None
     return cv2.cvtColor(data, cv2.COLOR_BGR2RGB)

@@ -100,6 +100,26 @@ def test_resized_run_labels_the_full_image(tmp_path):
         assert np.all(labels[:, 64 * k + 8 : 64 * (k + 1) - 8] == k)
 
 
+def test_masks_are_in_the_stored_pixel_grid_whatever_the_exif_orientation(tmp_path):
+    """COLMAP's cameras see a photo's pixels as stored; a photo tagged 'rotate 90' (EXIF orientation 6) must
+    get the mask of those pixels, not of the turned picture a viewer shows."""
+    from PIL import Image
+
+    model = _linear_model(tmp_path, metadata={**IDENTITY_META, "input_size": 96})
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    picture = Image.fromarray(_blocks())  # 96 wide, 64 high, six coloured bands across
+    picture.save(photos / "plain.png")
+    exif = Image.Exif()
+    exif[274] = 6
+    picture.save(photos / "tagged.png", exif=exif)
+    assert main(["segment", str(photos), "-o", str(tmp_path / "masks"), "--model", str(model)]) == 0
+    plain = cv2.imread(str(tmp_path / "masks" / "plain.png"), cv2.IMREAD_UNCHANGED)
+    tagged = cv2.imread(str(tmp_path / "masks" / "tagged.png"), cv2.IMREAD_UNCHANGED)
+    assert plain.shape == tagged.shape == (64, 96)
+    assert np.array_equal(plain, tagged)
+
+
 def test_class_ids_from_metadata_map_the_channels(tmp_path):
     weight = COLOUR_W[[0, 1, 3]][:, :, None, None]
     path = _model(tmp_path / "m.onnx", [(weight, COLOUR_B[[0, 1, 3]])], out_channels=3,
