@@ -259,6 +259,12 @@ def _run(args: argparse.Namespace) -> int:
     if args.truth_labels is None and not model.is_file():
         raise InputError(f"{model}: no segmentation model (train one with scripts/train_segmenter.py, or pass "
                          "--truth-labels for a synthetic site)")  # fmt: skip
+    if args.truth_labels is None:
+        from .segment import load_segmenter
+        from .tables import load_classes
+
+        # Checked against the contract now, not after the reconstruction's minutes (a second or so).
+        load_segmenter(model, load_classes(), threads=1)
     if isinstance(args.segment_size, int) and args.segment_size < 32:
         raise InputError(f"--segment-size {args.segment_size}: too small (the network needs 32 px or more)")
     if args.truth_labels is not None and not args.truth_labels.is_dir():

@@ -392,3 +392,17 @@ def test_evaluate_refuses_a_run_of_another_site(run_dir, tmp_path, capsys):
     assert main(["evaluate", str(work), str(site)]) == 2
     err = capsys.readouterr().err
     assert "its cameras do not fit" in err and "is it a run of this site?" in err
+
+
+def test_run_checks_the_model_before_the_reconstruction(tmp_path, monkeypatch):
+    import debris_twin.cli as cli
+    from debris_twin.errors import InputError
+
+    calls = []
+    monkeypatch.setattr(cli, "main", lambda argv: calls.append(argv[0]) or 0)
+    (tmp_path / "model.onnx").write_text("not a network")
+    args = cli.build_parser().parse_args(["run", str(DEMO / "images"), "-o", str(tmp_path / "w"), "--no-render",
+                                          "--model", str(tmp_path / "model.onnx")])  # fmt: skip
+    with pytest.raises(InputError, match=r"model.onnx: not a loadable ONNX model"):
+        args.func(args)
+    assert calls == []  # refused before minutes of reconstruction, not after them
