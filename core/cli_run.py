@@ -269,6 +269,10 @@ def _run(args: argparse.Namespace) -> int:
         raise InputError(f"--segment-size {args.segment_size}: too small (the network needs 32 px or more)")
     if args.truth_labels is not None and not args.truth_labels.is_dir():
         raise InputError(f"{args.truth_labels}: no such folder of label images")
+    label_stems = {p.stem for p in args.truth_labels.glob("*.png")} if args.truth_labels is not None else None
+    if label_stems is not None and not label_stems & {p.stem for p in images}:
+        raise InputError(f"{args.truth_labels}: no label image for any of the {len(images)} photos (they are "
+                         f"<photo stem>.png, such as {images[0].stem}.png)")  # fmt: skip
     masks = args.truth_labels or work / "masks"
 
     reconstruct = ["reconstruct", str(args.images), "-o", str(work)]

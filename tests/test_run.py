@@ -394,7 +394,7 @@ def test_evaluate_refuses_a_run_of_another_site(run_dir, tmp_path, capsys):
     assert "its cameras do not fit" in err and "is it a run of this site?" in err
 
 
-def test_run_checks_the_model_before_the_reconstruction(tmp_path, monkeypatch):
+def test_run_checks_the_model_and_the_labels_before_the_reconstruction(tmp_path, monkeypatch):
     import debris_twin.cli as cli
     from debris_twin.errors import InputError
 
@@ -404,5 +404,11 @@ def test_run_checks_the_model_before_the_reconstruction(tmp_path, monkeypatch):
     args = cli.build_parser().parse_args(["run", str(DEMO / "images"), "-o", str(tmp_path / "w"), "--no-render",
                                           "--model", str(tmp_path / "model.onnx")])  # fmt: skip
     with pytest.raises(InputError, match=r"model.onnx: not a loadable ONNX model"):
+        args.func(args)
+    (tmp_path / "labels").mkdir()
+    (tmp_path / "labels" / "IMG_0001.png").write_bytes((DEMO / "truth" / "labels" / "0000.png").read_bytes())
+    args = cli.build_parser().parse_args(["run", str(DEMO / "images"), "-o", str(tmp_path / "w"), "--no-render",
+                                          "--truth-labels", str(tmp_path / "labels")])  # fmt: skip
+    with pytest.raises(InputError, match=r"labels: no label image for any of the 30 photos .* such as 0000.png"):
         args.func(args)
     assert calls == []  # refused before minutes of reconstruction, not after them
