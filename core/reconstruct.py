@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import shutil
 import threading
@@ -107,6 +108,10 @@ class ReconstructOptions:
             raise InputError(f"dense size must be at least 100 px, got {self.dense_size}")
         if self.workers < 0:
             raise InputError(f"workers must be 0 (one per core) or more, got {self.workers}")
+        if self.max_features < 100:
+            raise InputError(f"max features must be at least 100 per image, got {self.max_features}")
+        if not (0 < self.target_grid < 10 and math.isfinite(self.target_grid)):
+            raise InputError(f"target grid must be a positive number of metres (under 10), got {self.target_grid}")
         if self.scale_from is not None:
             check_scale_from(self.scale_from)
 

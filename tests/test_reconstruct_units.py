@@ -384,6 +384,16 @@ def test_negative_worker_count_is_refused():
     ReconstructOptions(workers=0).validate()
 
 
+@pytest.mark.parametrize("options, message", [
+    ({"max_features": 0}, "max features must be at least 100 per image, got 0"),  # pycolmap's own check failed
+    ({"target_grid": -0.05}, "target grid must be a positive number of metres"),  # taken without a word
+    ({"target_grid": float("nan")}, "target grid must be a positive number of metres"),
+])  # fmt: skip
+def test_options_pycolmap_or_the_dense_size_cannot_use_are_refused(options, message):
+    with pytest.raises(InputError, match=message):
+        ReconstructOptions(**options).validate()
+
+
 def test_a_stage_run_again_makes_the_later_stages_run_again(tmp_path):
     from debris_twin.reconstruct import Stages
 
