@@ -152,6 +152,7 @@ class MeasureResult:
             "ground_rms_m": round(self.ground_plane.rms, 5),
             "n_objects": len(self.objects),
             "params": asdict(self.params),
+            "warnings": list(self.warnings),  # for the report: its readers never see the terminal
         }
 
 
@@ -229,6 +230,22 @@ def _group_stats(
     if not from_top:
         median = -median
     return cs[starts], median, std, count
+
+
+MIN_GRID_SPACINGS = 1.25  # the finest grid that still measures, in debris-point spacings (see measure_cloud)
+# The whole-site rasters take about 100 bytes a cell: 150 M cells is some 15 GB.
+MAX_GRID_CELLS = 150_000_000
+
+
+def _check_grid_fits(q: np.ndarray, grid_size: float, where: str) -> None:
+    """One line instead of running the machine out of memory (a 1 mm grid over a 20 m site is 250 M cells)."""
+    extent = q[:, :2].max(axis=0) - q[:, :2].min(axis=0)
+    cells = float(np.prod(np.floor(extent / grid_size) + 1))
+    if cells > MAX_GRID_CELLS:
+        finest = float(np.sqrt(np.prod(extent) / MAX_GRID_CELLS))
+        raise InputError(f"{where}: a {grid_size:g} m grid over this {extent[0]:.0f} x {extent[1]:.0f} m cloud is "
+                         f"{cells / 1e6:.0f} M cells, more than measure holds ({MAX_GRID_CELLS // 1_000_000} M); use "
+                         f"--grid-size {math.ceil(finest * 1000) / 1000:g} or more, or split the site")  # fmt: skip
 
 
 class _Grid:
@@ -598,6 +615,7 @@ def measure_cloud(
     plane = register_ground(local, cls, params, where)
     rot = plane.rotation_to_horizontal()
     q = (local - plane.point) @ rot.T
+    _check_grid_fits(q, gs, where)
     grid = _Grid(q, gs)
     square = np.ones((3, 3), bool)
 
@@ -622,6 +640,17 @@ def measure_cloud(
     plan = _plan_cover(q, cls, grid, classes, params, candidates, hidden)
 
     warnings: list[str] = []
+    spacing = debris_spacing(q, is_ground)
+    if spacing > 0 and gs < MIN_GRID_SPACINGS * spacing:
+        # A cell farther than one cell from every point counts for nothing, so a grid about as fine as
+        # the points leaves holes in every footprint. Measured on scenes/demo_labelled.ply (2.07 cm
+        # apart), its 2.14 m3 stack: 2.14 at 5 cm (2.4 spacings), 2.09 at 1.33, 2.04 at 1.21, 1.94 at
+        # 1.08, 1.77 at 0.96.
+        finest = math.ceil(MIN_GRID_SPACINGS * spacing * 1000) / 1000
+        warnings.append(f"the {gs:g} m grid is finer than {MIN_GRID_SPACINGS:g} times the debris points' spacing "
+                        f"({100 * spacing:.1f} cm): cells between the points stay empty and the volumes come out low "
+                        "(about 5 % at 1.2 spacings, 17 % at 1); "
+                        f"use --grid-size {finest:g} or more")  # fmt: skip
     records: list[dict] = []
     point_record = np.full(len(cloud), -1, dtype=np.int64)  # index into records
     min_cells = params.min_object_area_m2 / (gs * gs) - 1e-9

@@ -313,6 +313,10 @@ def write_report(workdir: str | os.PathLike[str], out: str | os.PathLike[str] | 
                  "buildings or under trees is missed. Objects of one class that touch are counted as one.</li>"
                  "<li>Flight speeds assume nothing holds the object but its weight; ties and ballast raise them.</li>"
                  "</ul>")  # fmt: skip
+    cautions = [str(w) for w in meta.get("warnings") or []]
+    if cautions:
+        parts.append("<h2>Warnings from the measurement</h2><ul>"
+                     + "".join(f"<li>{html.escape(w)}</li>" for w in cautions) + "</ul>")  # fmt: skip
     survey = _survey_items(workdir, meta)
     if survey:
         parts.append("<h2>How good the survey is</h2><ul>" + "".join(f"<li>{item}</li>" for item in survey) + "</ul>")

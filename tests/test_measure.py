@@ -127,6 +127,18 @@ def test_small_fragments_are_dropped():
     assert np.all(result.instance[stray] == -1)
 
 
+def test_a_grid_too_fine_for_memory_is_refused_with_one_that_fits():
+    from debris_twin.errors import InputError
+
+    _, cloud = standard_site(0.0)
+    extent = np.ptp(cloud.xyz[:, :2], axis=0)
+    with pytest.raises(InputError, match=r"site.ply: a 0.0005 m grid over this .* M cells, more than measure holds "
+                                         r"\(150 M\); use --grid-size (0\.\d+) or more") as caught:  # fmt: skip
+        measure_cloud(cloud, CLASSES, MeasureParams(grid_size=0.0005), where="site.ply")
+    suggested = float(caught.value.args[0].split("--grid-size ")[1].split()[0])
+    assert np.prod(extent / suggested) <= 150e6 * 1.05  # the size it names fits
+
+
 def test_grid_size_changes_little():
     site, cloud = standard_site(0.0)
     coarse = measure_cloud(cloud, CLASSES, MeasureParams(grid_size=0.10))
@@ -217,3 +229,25 @@ def test_stray_points_above_a_stack_do_not_raise_its_top():
     assert result.objects[0].volume_m3 == pytest.approx(stack.envelope_volume, rel=0.02)
     trusting = measure_cloud(noisy, CLASSES, MeasureParams(stray_rise_m=math.inf))
     assert trusting.objects[0].volume_m3 > 1.04 * stack.envelope_volume
+
+
+def test_a_grid_about_as_fine_as_the_points_is_warned_of_and_the_report_says_so(tmp_path):
+    """On scenes/demo_labelled.ply (debris points 2.07 cm apart) a 2 cm grid leaves holes in every footprint:
+    its 2.14 m3 stack measures 1.77. The measurement must say so where the report's readers see it."""
+    from pathlib import Path
+
+    from debris_twin.cli import main
+    from debris_twin.plyio import read_ply
+
+    demo = Path(__file__).resolve().parents[1] / "scenes" / "demo_labelled.ply"
+    cloud = read_ply(demo)
+    fine = measure_cloud(cloud, CLASSES, MeasureParams(grid_size=0.02))
+    (warning,) = [w for w in fine.warnings if "finer than" in w]
+    assert "debris points' spacing (2.1 cm)" in warning and "use --grid-size 0.026 or more" in warning
+    assert max(o.volume_m3 for o in fine.objects if o.class_name == "plywood") < 0.9 * 2.14  # the harm it names
+    assert not [w for w in measure_cloud(cloud, CLASSES).warnings if "finer than" in w]  # not at the default 5 cm
+    out = tmp_path / "out"
+    assert main(["measure", str(demo), "-o", str(out), "--grid-size", "0.02"]) == 0
+    assert main(["risk", str(out)]) == 0 and main(["report", str(out)]) == 0
+    page = (out / "report.html").read_text()
+    assert "Warnings from the measurement" in page and "use --grid-size 0.026 or more" in page
