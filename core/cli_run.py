@@ -18,7 +18,6 @@ import argparse
 import hashlib
 import importlib.metadata
 import json
-import resource
 import subprocess
 import sys
 import time
@@ -177,6 +176,10 @@ def _portable(command: list[str], places: dict[str, Path]) -> list[str]:
 
 
 def _peak_mib() -> float:
+    try:
+        import resource
+    except ImportError:  # not on Windows: the figure is left out, not the run
+        return 0.0
     own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     return max(own, children) / 1024
@@ -206,10 +209,13 @@ def _lock_workdir(work: Path) -> IO[str]:
     """An exclusive lock on WORKDIR/.run.lock. Two runs in one folder would rewrite each other's files and
     run.json under each other; the second one is refused instead. The system drops the lock when the
     process ends, killed or not, so a stale lock file never blocks a rerun."""
-    import fcntl
     import os
 
     handle = open(work / ".run.lock", "a+")  # noqa: SIM115 (held open for the whole run)
+    try:
+        import fcntl
+    except ImportError:  # Windows: no flock; the run goes on unguarded rather than not at all
+        return handle
     try:
         fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError:
