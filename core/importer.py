@@ -74,12 +74,20 @@ def _read_cloud(path: Path, epsg: int | None) -> PointCloud:
     return PointCloud(make_points(cloud.xyz, **fields), cloud.geo, dict(cloud.meta))
 
 
-# The model's sparse points must lie on the cloud: a median distance from them to it over this share of
-# the model's extent means the two are in different frames (metres apart), not a noisy cloud.
-MAX_SPARSE_OFF_CLOUD = 0.01
+# The model's sparse points must lie on the cloud. On the demo they are a median 3.2 cm from our own
+# cloud, 0.9 of its point spacing; more than this many spacings (or this share of the model's extent,
+# for the noise of a large model's points) means the two are in different frames.
+MAX_SPARSE_OFF_SPACINGS = 5.0
+MAX_SPARSE_OFF_EXTENT = 0.001
+# A flat site's ground hides a shift, turn or scale within its plane from the distances, not from the
+# colours: the grey levels of the model's points against those of the cloud's nearest points correlate
+# 0.94 on the demo in place, 0.88 shifted 10 cm, 0.73 at 20 cm, 0.54 at 50 cm, 0.69 turned 2 deg, 0.79
+# scaled 1.02, 0.61 scaled 1.05.
+MIN_COLOUR_CORRELATION = 0.75
 
 
-def check_cloud_on_model(rec, cloud_xyz: np.ndarray, where: Path) -> None:  # noqa: ANN001 (pycolmap)
+def check_cloud_on_model(rec, cloud_xyz: np.ndarray, where: Path,  # noqa: ANN001 (pycolmap)
+                         cloud_grey: np.ndarray | None = None) -> None:  # fmt: skip
     """One-line InputError when the cloud does not lie where the model's sparse points are.
 
     The stages after this one see the cloud through the model's cameras, so a cloud in another frame
@@ -88,21 +96,39 @@ def check_cloud_on_model(rec, cloud_xyz: np.ndarray, where: Path) -> None:  # no
     """
     from scipy.spatial import cKDTree
 
-    sparse = np.array([p.xyz for p in rec.points3D.values()], dtype=np.float64).reshape(-1, 3)
-    if len(sparse) < 10:
+    points = list(rec.points3D.values())
+    if len(points) < 10:
         return
-    if len(sparse) > 20000:
-        sparse = sparse[np.random.default_rng(0).choice(len(sparse), 20000, replace=False)]
+    if len(points) > 20000:
+        points = [points[i] for i in np.random.default_rng(0).choice(len(points), 20000, replace=False)]
+    sparse = np.array([p.xyz for p in points], dtype=np.float64).reshape(-1, 3)
     lo, hi = np.percentile(sparse, [5, 95], axis=0)
     extent = float(np.linalg.norm(hi - lo))
-    step = max(1, len(cloud_xyz) // 2_000_000)  # every point is not needed to see a frame apart
-    distance, _ = cKDTree(cloud_xyz[::step]).query(sparse, workers=-1)
+    tree = cKDTree(cloud_xyz)
+    distance, nearest = tree.query(sparse, workers=-1)
     off = float(np.median(distance))
-    if off > MAX_SPARSE_OFF_CLOUD * extent:
+    probe = cloud_xyz[np.random.default_rng(0).choice(len(cloud_xyz), min(20000, len(cloud_xyz)), replace=False)]
+    spacing = float(np.median(tree.query(probe, k=2, workers=-1)[0][:, 1]))
+    allowed = max(MAX_SPARSE_OFF_SPACINGS * spacing, MAX_SPARSE_OFF_EXTENT * extent)
+    if off > allowed:
         raise InputError(f"{where}: the cloud is not in the model's frame: the model's sparse points lie a median "
-                         f"{off:.2f} units from it, over {MAX_SPARSE_OFF_CLOUD:.0%} of the model's "
-                         f"{extent:.1f}; export the cloud in the model's coordinates (as COLMAP's fused.ply is), "
-                         "or model and cloud in one projected CRS (then --epsg N)")  # fmt: skip
+                         f"{off:.3g} units from it, against {allowed:.3g} for a cloud in that frame ({spacing:.3g} "
+                         "between its points); export the cloud in the model's coordinates (as COLMAP's fused.ply "
+                         "is), or model and cloud in one projected CRS (then --epsg N)")  # fmt: skip
+    if cloud_grey is None:
+        return
+    near = distance <= allowed  # where the two meet: a cloud cropped smaller than the model says nothing beyond
+    ours = np.array([p.color for p in points], dtype=np.float64).mean(axis=1)[near]
+    theirs = np.asarray(cloud_grey, dtype=np.float64)[nearest[near]]
+    if near.sum() < 50 or ours.std() == 0 or theirs.std() == 0:
+        return  # no colour to compare (a grey cloud, a model without point colours)
+    correlation = float(np.corrcoef(ours, theirs)[0, 1])
+    if correlation < MIN_COLOUR_CORRELATION:
+        raise InputError(f"{where}: the cloud does not line up with the model: the colours of the model's points "
+                         f"and of the cloud's nearest points correlate {correlation:.2f} (a cloud in the model's frame "
+                         f"gives about 0.9; under {MIN_COLOUR_CORRELATION} it is shifted, turned or scaled against "
+                         "it); export the cloud in the model's coordinates, or both in one projected CRS (--epsg N)")
+        # fmt: skip
 
 
 def import_reconstruction(
@@ -136,7 +162,9 @@ def import_reconstruction(
     if dense is not None:
         # A LAS cloud was read around a round offset; in the file it is where the model should be too.
         in_file = dense.xyz + np.asarray(dense.geo.offset) if dense.geo and dense.geo.offset else dense.xyz
-        check_cloud_on_model(rec, in_file, Path(cloud))
+        grey = (np.mean([dense.points[c].astype(np.float64) for c in ("red", "green", "blue")], axis=0)
+                if all(dense.has(c) for c in ("red", "green", "blue")) else None)  # fmt: skip
+        check_cloud_on_model(rec, in_file, Path(cloud), grey)
     infos = {}
     if images is not None:
         good, _ = scan_images(images)

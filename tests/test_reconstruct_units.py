@@ -423,3 +423,45 @@ def test_a_stage_run_again_makes_the_later_stages_run_again(tmp_path):
     assert runs[-1] == "b"
     chain()
     assert runs == ["a", "b", "a", "b", "b"]
+
+
+def _textured_ground(xy: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Grey levels of a ground with patches a metre or so across, as gravel, soil and grass give."""
+    x, y = xy[:, 0], xy[:, 1]
+    pattern = np.sin(x * 2.1) + np.sin(y * 1.7 + 0.5 * x) + np.sin(x * 5.3 - y * 4.1)
+    return np.clip(128 + 35 * pattern + rng.normal(0, 6, len(xy)), 0, 255)
+
+
+@pytest.mark.parametrize("move, refused", [
+    ("none", None),
+    ("up 1 m", "sparse points lie a median"),  # off the surface: the distances show it
+    ("east 0.4 m", "colours of the model's points"),  # along a flat ground: only the colours show it
+    ("turned 4 deg", "colours of the model's points"),
+    ("scaled 1.06", "colours of the model's points"),
+])  # fmt: skip
+def test_an_imported_cloud_must_lie_on_the_model(move, refused):
+    from pathlib import Path
+
+    import pycolmap
+
+    from debris_twin.importer import check_cloud_on_model
+
+    rng = np.random.default_rng(3)
+    gx, gy = np.meshgrid(np.arange(-15, 15, 0.03), np.arange(-12, 12, 0.03))
+    dense = np.column_stack([gx.ravel(), gy.ravel(), 0.05 * gx.ravel()])  # a gentle slope
+    grey = _textured_ground(dense[:, :2], rng)
+    rec = pycolmap.Reconstruction()
+    for xy in rng.uniform([-14, -11], [14, 11], (3000, 2)):
+        g = _textured_ground(xy[None], rng)[0]
+        rec.add_point3D(np.array([xy[0], xy[1], 0.05 * xy[0]]), pycolmap.Track(), np.full(3, g, np.uint8))
+    c = dense.mean(axis=0)
+    a = np.radians(4)
+    turn = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    moved = {"none": dense, "up 1 m": dense + [0, 0, 1.0], "east 0.4 m": dense + [0.4, 0, 0],
+             "turned 4 deg": (dense - c) @ turn.T + c, "scaled 1.06": (dense - c) * 1.06 + c}[move]  # fmt: skip
+    if refused is None:
+        check_cloud_on_model(rec, moved, Path("cloud.laz"), grey)
+        check_cloud_on_model(rec, moved, Path("cloud.laz"), None)  # no colour: the distances alone
+    else:
+        with pytest.raises(InputError, match=rf"cloud.laz: .*{refused}"):
+            check_cloud_on_model(rec, moved, Path("cloud.laz"), grey)
