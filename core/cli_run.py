@@ -218,12 +218,14 @@ def _lock_workdir(work: Path) -> IO[str]:
         return handle
     try:
         fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
+    except BlockingIOError:
         handle.seek(0)
         holder = handle.read().strip() or "?"
         handle.close()
         raise InputError(f"{work}: another debris-twin run is working in this folder (process {holder}); wait for "
                          "it to finish, or use another work folder") from None  # fmt: skip
+    except OSError:  # a file system without locks (some network mounts): unguarded, as before
+        return handle
     handle.seek(0)
     handle.truncate()
     handle.write(str(os.getpid()))

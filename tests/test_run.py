@@ -371,6 +371,15 @@ def test_a_second_run_in_the_same_work_folder_is_refused(tmp_path, monkeypatch):
     assert args.func(args) == 0 and calls[0] == "reconstruct"
     with open(work / ".run.lock") as handle:  # and a finished run lets go of it
         fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    # A file system that cannot lock (some network mounts say ENOLCK) must not stop every run there.
+    import errno
+
+    def no_locks(*_):
+        raise OSError(errno.ENOLCK, "No locks available")
+
+    monkeypatch.setattr(fcntl, "flock", no_locks)
+    calls.clear()
+    assert args.func(args) == 0 and calls[0] == "reconstruct"  # it ran, unguarded
 
 
 def test_evaluate_refuses_a_run_of_another_site(run_dir, tmp_path, capsys):
