@@ -24,7 +24,7 @@ from .atomic import atomic_write
 from .cameras import read_model
 from .debris_table import read_table
 from .errors import InputError
-from .georef import LocalFrame, umeyama
+from .georef import LocalFrame, ransac_similarity, umeyama
 from .plyio import GeoOrigin, read_ply
 from .risk import flies_from_category, kinetic_energy, missile_of, urgency
 from .tables import ClassTable, load_categories, load_classes
@@ -90,7 +90,7 @@ def stated_error_coverage(objects: list[dict], min_volume_m3: float = 0.1) -> di
             "within_2_sigma": float(np.mean(z <= 2.0))}  # fmt: skip
 
 
-MAX_CAMERA_RMS_M = 1.0  # camera centres of a run of the site, against its true ones after a similarity
+MAX_CAMERA_OFF_M = 1.0  # a camera centre of a run of the site from its true one, after a similarity
 
 
 def _check_rendered(sitedir: Path) -> None:
@@ -138,14 +138,18 @@ def evaluate(workdir: str | os.PathLike[str], sitedir: str | os.PathLike[str], c
         if len(names) >= 3:
             src = _to_site(np.array([run_c[n] for n in names]), measured.geo, site_geo, "sparse")
             dst = np.array([true_c[n] for n in names])
-            sim = umeyama(src, dst, with_scale=True)
             # SfM's cameras agree with the true ones to centimetres once the GPS's offset and scale are
-            # taken out; metres mean the run is of another site (or another flight with the same names).
-            rms = float(np.sqrt(np.mean(np.sum((sim.apply(src) - dst) ** 2, axis=1))))
-            if rms > MAX_CAMERA_RMS_M:
-                raise InputError(f"{workdir}: its cameras do not fit {sitedir}'s: {rms:.1f} m RMS over the "
-                                 f"{len(names)} photos of the same names, after the best similarity; is it a run "
-                                 "of this site?")  # fmt: skip
+            # taken out; most of them metres off means the run is of another site (or another flight
+            # with the same names). Fitted robustly, so that a bad run's few lost cameras neither drag
+            # the fit nor stop the evaluation that is to show them.
+            try:
+                sim, fits = ransac_similarity(src, dst, MAX_CAMERA_OFF_M)
+            except InputError:  # one flight line: no rotation about it to find; fitted as before
+                sim, fits = umeyama(src, dst, with_scale=True), None
+            if fits is not None and fits.mean() < 0.5:
+                raise InputError(f"{workdir}: its cameras do not fit {sitedir}'s: {int(fits.sum())} of the "
+                                 f"{len(names)} photos of the same names within {MAX_CAMERA_OFF_M:g} m after the best "
+                                 "similarity; is it a run of this site?")  # fmt: skip
             georef = {"scale_error": float(sim.scale - 1),
                       "camera_offset_m": float(np.median(np.linalg.norm(src - dst, axis=1)))}  # fmt: skip
             if len(rows):

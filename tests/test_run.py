@@ -384,23 +384,40 @@ def test_a_second_run_in_the_same_work_folder_is_refused(tmp_path, monkeypatch):
 
 def test_evaluate_refuses_a_run_of_another_site(run_dir, tmp_path, capsys):
     """Photos are named 0000.jpg.. on every synthetic site: the cameras, not the names, say whether a run is
-    of this site. Here the site's true poses are dealt out to other names, as a different flight's would."""
+    of this site. Here the site's true poses are dealt out to other names, as a different flight's would;
+    then a bad run of the site is imitated, two cameras 20 m off, which must still be evaluated."""
+    import re
     import shutil
 
     work, _ = run_dir
     site = tmp_path / "site"
     shutil.copytree(DEMO / "truth", site / "truth")
     images_txt = site / "truth" / "cameras" / "images.txt"
-    lines = images_txt.read_text().splitlines()
-    poses = [i for i, line in enumerate(lines) if line and not line.startswith("#") and line.endswith(".jpg")]
-    names = [lines[i].rsplit(" ", 1)[1] for i in poses]
+    original = images_txt.read_text().splitlines()
+    poses = [i for i, line in enumerate(original) if line and not line.startswith("#") and line.endswith(".jpg")]
+    names = [original[i].rsplit(" ", 1)[1] for i in poses]
+
+    def write(lines):
+        images_txt.write_text("\n".join(lines) + "\n")
+
+    dealt = list(original)
     for i, name in zip(poses, names[7:] + names[:7], strict=True):
-        lines[i] = lines[i].rsplit(" ", 1)[0] + " " + name
-    images_txt.write_text("\n".join(lines) + "\n")
+        dealt[i] = original[i].rsplit(" ", 1)[0] + " " + name
+    write(dealt)
     capsys.readouterr()
     assert main(["evaluate", str(work), str(site)]) == 2
     err = capsys.readouterr().err
-    assert "its cameras do not fit" in err and "is it a run of this site?" in err
+    fits = re.search(r"its cameras do not fit .*: (\d+) of the 30 photos .* is it a run of this site\?", err)
+    assert fits and int(fits.group(1)) < 15, err
+    lost = list(original)
+    for i in (poses[3], poses[17]):
+        fields = lost[i].split()
+        fields[5] = repr(float(fields[5]) + 20.0)  # TX: the camera's centre moves 20 m
+        lost[i] = " ".join(fields)
+    write(lost)
+    assert main(["evaluate", str(work), str(site)]) == 0
+    summary = json.loads((work / "evaluation.json").read_text())["summary"]
+    assert summary["matched"] == 12 and summary["false"] == 0
 
 
 def test_run_checks_the_model_and_the_labels_before_the_reconstruction(tmp_path, monkeypatch):
