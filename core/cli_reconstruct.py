@@ -79,6 +79,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     q.add_argument("--gcp", type=str, default=None, metavar="FILE", help="OpenDroneMap gcp_list.txt")
     q.add_argument("--epsg", type=int, default=None,
                    help="model and cloud are already in this projected CRS (e.g. 32615 for UTM 15N)")  # fmt: skip
+    q.add_argument("--trust-cloud-frame", action="store_true",
+                   help="skip the check that the cloud lies on the model's points (for a cloud cropped to a small "
+                   "part of the model, or coloured by something other than the photos)")  # fmt: skip
     _scale_from(q)
     q.set_defaults(func=run_import)
 
@@ -123,6 +126,7 @@ def run_import(args: argparse.Namespace) -> int:
     report = import_reconstruction(
         args.model, args.workdir, cloud=args.cloud, images=args.images, geo=args.geo, gcp=args.gcp,
         epsg=args.epsg, scale_from=tuple(args.scale_from) if args.scale_from else None,
+        trust_cloud_frame=args.trust_cloud_frame,
     )  # fmt: skip
     for warning in report["warnings"]:
         print(f"debris-twin import-reconstruction: warning: {warning}", file=sys.stderr)

@@ -84,6 +84,7 @@ MAX_SPARSE_OFF_EXTENT = 0.001
 # 0.94 on the demo in place, 0.88 shifted 10 cm, 0.73 at 20 cm, 0.54 at 50 cm, 0.69 turned 2 deg, 0.79
 # scaled 1.02, 0.61 scaled 1.05.
 MIN_COLOUR_CORRELATION = 0.75
+MIN_SHARE_OVER_CLOUD = 0.05  # of the model's points over the cloud in plan, or it is elsewhere
 
 
 def check_cloud_on_model(rec, cloud_xyz: np.ndarray, where: Path,  # noqa: ANN001 (pycolmap)
@@ -104,6 +105,19 @@ def check_cloud_on_model(rec, cloud_xyz: np.ndarray, where: Path,  # noqa: ANN00
     sparse = np.array([p.xyz for p in points], dtype=np.float64).reshape(-1, 3)
     lo, hi = np.percentile(sparse, [5, 95], axis=0)
     extent = float(np.linalg.norm(hi - lo))
+    # Only the model's points over the cloud count: a cloud cropped to the jobsite is in the model's
+    # frame all the same. Over it means in a plan cell (2 % of the model's extent) the cloud occupies.
+    cell = max(0.02 * extent, 1e-9)
+    occupied = set(map(tuple, np.unique(np.floor(cloud_xyz[:, :2] / cell).astype(np.int64), axis=0).tolist()))
+    keys = np.floor(sparse[:, :2] / cell).astype(np.int64)
+    over = np.array([(a, b) in occupied for a, b in keys.tolist()])
+    if over.sum() < max(10, MIN_SHARE_OVER_CLOUD * len(sparse)):
+        raise InputError(f"{where}: the cloud is not where the model is: {int(over.sum())} of the model's "
+                         f"{len(sparse)} points lie over it in plan; it is in another frame, or cropped to a "
+                         "small part of the model (--trust-cloud-frame if you know it is in the model's "
+                         "frame)")  # fmt: skip
+    points = [p for p, keep in zip(points, over, strict=True) if keep]
+    sparse = sparse[over]
     tree = cKDTree(cloud_xyz)
     distance, nearest = tree.query(sparse, workers=-1)
     off = float(np.median(distance))
@@ -114,7 +128,8 @@ def check_cloud_on_model(rec, cloud_xyz: np.ndarray, where: Path,  # noqa: ANN00
         raise InputError(f"{where}: the cloud is not in the model's frame: the model's sparse points lie a median "
                          f"{off:.3g} units from it, against {allowed:.3g} for a cloud in that frame ({spacing:.3g} "
                          "between its points); export the cloud in the model's coordinates (as COLMAP's fused.ply "
-                         "is), or model and cloud in one projected CRS (then --epsg N)")  # fmt: skip
+                         "is), or model and cloud in one projected CRS (then --epsg N); --trust-cloud-frame to "
+                         "skip this check")  # fmt: skip
     if cloud_grey is None:
         return
     near = distance <= allowed  # where the two meet: a cloud cropped smaller than the model says nothing beyond
@@ -127,7 +142,8 @@ def check_cloud_on_model(rec, cloud_xyz: np.ndarray, where: Path,  # noqa: ANN00
         raise InputError(f"{where}: the cloud does not line up with the model: the colours of the model's points "
                          f"and of the cloud's nearest points correlate {correlation:.2f} (a cloud in the model's frame "
                          f"gives about 0.9; under {MIN_COLOUR_CORRELATION} it is shifted, turned or scaled against "
-                         "it); export the cloud in the model's coordinates, or both in one projected CRS (--epsg N)")
+                         "it); export the cloud in the model's coordinates, or both in one projected CRS (--epsg N); "
+                         "--trust-cloud-frame if its colours are not the photos' (intensity, another camera)")
         # fmt: skip
 
 
@@ -140,8 +156,10 @@ def import_reconstruction(
     gcp: str | None = None,
     epsg: int | None = None,
     scale_from: tuple[float, ...] | None = None,
+    trust_cloud_frame: bool = False,
 ) -> dict:
-    """Import a model (and cloud) into WORKDIR; returns the report written to reconstruction.json."""
+    """Import a model (and cloud) into WORKDIR; returns the report written to reconstruction.json.
+    `trust_cloud_frame` skips the check that the cloud lies on the model (`check_cloud_on_model`)."""
 
     from .cameras import open_reconstruction
     from .georef import read_geo_txt
@@ -164,7 +182,8 @@ def import_reconstruction(
         in_file = dense.xyz + np.asarray(dense.geo.offset) if dense.geo and dense.geo.offset else dense.xyz
         grey = (np.mean([dense.points[c].astype(np.float64) for c in ("red", "green", "blue")], axis=0)
                 if all(dense.has(c) for c in ("red", "green", "blue")) else None)  # fmt: skip
-        check_cloud_on_model(rec, in_file, Path(cloud), grey)
+        if not trust_cloud_frame:
+            check_cloud_on_model(rec, in_file, Path(cloud), grey)
     infos = {}
     if images is not None:
         good, _ = scan_images(images)

@@ -337,8 +337,11 @@ def test_import_of_a_projected_model_and_cloud_and_of_a_cloud_in_another_frame(s
     assert _main(["import-reconstruction", str(work / "sfm"), "--cloud", str(tmp_path / "site.laz"),
                   "-o", str(tmp_path / "wrong")]) == 2  # fmt: skip
     err = capsys.readouterr().err
-    assert "site.laz: the cloud is not in the model's frame" in err and len(err.strip().splitlines()) == 1
-    assert not (tmp_path / "wrong").exists()
+    assert "site.laz: the cloud is not where the model is" in err and len(err.strip().splitlines()) == 1
+    assert "--trust-cloud-frame" in err and not (tmp_path / "wrong").exists()
+    # The user's word overrides the check (a cloud cropped to a corner, or coloured by intensity).
+    assert _main(["import-reconstruction", str(work / "sfm"), "--cloud", str(tmp_path / "site.laz"),
+                  "--trust-cloud-frame", "-o", str(tmp_path / "trusted")]) == 0  # fmt: skip
 
 
 # --- Without GPS ----------------------------------------------------------------------------------

@@ -438,6 +438,8 @@ def _textured_ground(xy: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     ("east 0.4 m", "colours of the model's points"),  # along a flat ground: only the colours show it
     ("turned 4 deg", "colours of the model's points"),
     ("scaled 1.06", "colours of the model's points"),
+    ("cropped to 8 x 8 m", None),  # a cloud of the jobsite only is in the model's frame all the same
+    ("1 km east", "the cloud is not where the model is: 0 of the model's 3000 points"),
 ])  # fmt: skip
 def test_an_imported_cloud_must_lie_on_the_model(move, refused):
     from pathlib import Path
@@ -458,7 +460,11 @@ def test_an_imported_cloud_must_lie_on_the_model(move, refused):
     a = np.radians(4)
     turn = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
     moved = {"none": dense, "up 1 m": dense + [0, 0, 1.0], "east 0.4 m": dense + [0.4, 0, 0],
-             "turned 4 deg": (dense - c) @ turn.T + c, "scaled 1.06": (dense - c) * 1.06 + c}[move]  # fmt: skip
+             "turned 4 deg": (dense - c) @ turn.T + c, "scaled 1.06": (dense - c) * 1.06 + c,
+             "cropped to 8 x 8 m": dense, "1 km east": dense + [1000, 0, 0]}[move]  # fmt: skip
+    if move.startswith("cropped"):
+        keep = (np.abs(dense[:, 0]) < 4) & (np.abs(dense[:, 1]) < 4)
+        moved, grey = dense[keep], grey[keep]
     if refused is None:
         check_cloud_on_model(rec, moved, Path("cloud.laz"), grey)
         check_cloud_on_model(rec, moved, Path("cloud.laz"), None)  # no colour: the distances alone
