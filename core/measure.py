@@ -625,6 +625,7 @@ def measure_cloud(
     g_cells, g_height, _, _ = _group_stats(grid.cell[is_ground], q[is_ground, 2], wide_band, False)
     occupied_debris = np.zeros(grid.shape, dtype=bool)
     occupied_debris.ravel()[np.unique(grid.cell[~is_ground])] = True
+    spacing = debris_spacing(q, is_ground)
     site = _Site(
         grid=grid,
         params=params,
@@ -632,7 +633,7 @@ def measure_cloud(
         ground_height=grid.raster(g_cells, g_height),
         debris_halo=ndimage.binary_dilation(occupied_debris, structure=square, iterations=2),
         to_site=lambda p: p @ rot + plane.point + shift,
-        outline_sigma=outline_sigma(q, is_ground, params),
+        outline_sigma=outline_sigma(spacing, params),
         scale_sigma=scale or 0.0,
     )
     hidden = _hidden_ground(q, cls, site, classes, max(params.hidden_margin_m, params.noise_band_sigmas * noise))
@@ -640,7 +641,6 @@ def measure_cloud(
     plan = _plan_cover(q, cls, grid, classes, params, candidates, hidden)
 
     warnings: list[str] = []
-    spacing = debris_spacing(q, is_ground)
     if spacing > 0 and gs < MIN_GRID_SPACINGS * spacing:
         # A cell farther than one cell from every point counts for nothing, so a grid about as fine as
         # the points leaves holes in every footprint. Measured on scenes/demo_labelled.ply (2.07 cm
@@ -718,11 +718,11 @@ def cloud_scale_sigma(cloud: PointCloud, params: MeasureParams, where: str) -> f
     return float(value)
 
 
-def outline_sigma(q: np.ndarray, is_ground: np.ndarray, params: MeasureParams) -> float:
+def outline_sigma(debris_spacing_m: float, params: MeasureParams) -> float:
     """One sigma of an outline's position (m): `outline_sigma_m`, else spacings of the debris points."""
     if params.outline_sigma_m is not None:
         return float(params.outline_sigma_m)
-    return params.outline_sigma_spacings * debris_spacing(q, is_ground)
+    return params.outline_sigma_spacings * debris_spacing_m
 
 
 def debris_spacing(xyz: np.ndarray, is_ground: np.ndarray) -> float:
