@@ -97,6 +97,8 @@ def check_cloud_on_model(rec, cloud_xyz: np.ndarray, where: Path,  # noqa: ANN00
     """
     from scipy.spatial import cKDTree
 
+    from .project import point_spacing
+
     points = list(rec.points3D.values())
     if len(points) < 10:
         return
@@ -108,9 +110,15 @@ def check_cloud_on_model(rec, cloud_xyz: np.ndarray, where: Path,  # noqa: ANN00
     # Only the model's points over the cloud count: a cloud cropped to the jobsite is in the model's
     # frame all the same. Over it means in a plan cell (2 % of the model's extent) the cloud occupies.
     cell = max(0.02 * extent, 1e-9)
-    occupied = set(map(tuple, np.unique(np.floor(cloud_xyz[:, :2] / cell).astype(np.int64), axis=0).tolist()))
-    keys = np.floor(sparse[:, :2] / cell).astype(np.int64)
-    over = np.array([(a, b) in occupied for a, b in keys.tolist()])
+    cloud_cells = np.floor(cloud_xyz[:, :2] / cell).astype(np.int64)
+    sparse_cells = np.floor(sparse[:, :2] / cell).astype(np.int64)
+    low = np.minimum(cloud_cells.min(axis=0), sparse_cells.min(axis=0))
+    rows = int(max(cloud_cells[:, 1].max(), sparse_cells[:, 1].max()) - low[1]) + 1
+
+    def key(cells: np.ndarray) -> np.ndarray:  # one integer per plan cell
+        return (cells[:, 0] - low[0]) * rows + (cells[:, 1] - low[1])
+
+    over = np.isin(key(sparse_cells), key(cloud_cells))
     if over.sum() < max(10, MIN_SHARE_OVER_CLOUD * len(sparse)):
         raise InputError(f"{where}: the cloud is not where the model is: {int(over.sum())} of the model's "
                          f"{len(sparse)} points lie over it in plan; it is in another frame, or cropped to a "
@@ -121,8 +129,7 @@ def check_cloud_on_model(rec, cloud_xyz: np.ndarray, where: Path,  # noqa: ANN00
     tree = cKDTree(cloud_xyz)
     distance, nearest = tree.query(sparse, workers=-1)
     off = float(np.median(distance))
-    probe = cloud_xyz[np.random.default_rng(0).choice(len(cloud_xyz), min(20000, len(cloud_xyz)), replace=False)]
-    spacing = float(np.median(tree.query(probe, k=2, workers=-1)[0][:, 1]))
+    spacing = point_spacing(cloud_xyz, tree=tree)
     allowed = max(MAX_SPARSE_OFF_SPACINGS * spacing, MAX_SPARSE_OFF_EXTENT * extent)
     if off > allowed:
         raise InputError(f"{where}: the cloud is not in the model's frame: the model's sparse points lie a median "

@@ -88,16 +88,17 @@ class Projection:
     timings: dict[str, float] = field(default_factory=dict)
 
 
-def point_spacing(xyz: np.ndarray, sample: int = 20000, seed: int = 0) -> float:
-    """Median distance from a point to its nearest neighbour (metres), from a random sample of points."""
+def point_spacing(xyz: np.ndarray, sample: int = 20000, seed: int = 0, tree=None) -> float:  # noqa: ANN001
+    """Median distance from a point to its nearest neighbour (metres), from a random sample of points.
+    `tree`: a scipy cKDTree the caller already built over these (finite) points, to use instead of a new one."""
     from scipy.spatial import cKDTree
 
     xyz = np.asarray(xyz, dtype=np.float64)
-    finite = np.isfinite(xyz).all(axis=1)
-    xyz = xyz[finite]
+    if tree is None:
+        xyz = xyz[np.isfinite(xyz).all(axis=1)]
     if len(xyz) < 2:
         raise InputError("the cloud needs at least two finite points to estimate its spacing")
-    tree = cKDTree(xyz)
+    tree = tree if tree is not None else cKDTree(xyz)
     rng = np.random.default_rng(seed)
     probe = xyz[rng.choice(len(xyz), size=min(sample, len(xyz)), replace=False)]
     dist, _ = tree.query(probe, k=2)
