@@ -245,21 +245,19 @@ def _imported(work: Path) -> dict | None:
 
 
 def run(args: argparse.Namespace) -> int:
-    list_images(args.images)  # a folder without photos is refused before the work folder is made
+    images = list_images(args.images)  # a folder without photos is refused before the work folder is made
     args.workdir.mkdir(parents=True, exist_ok=True)
     lock = _lock_workdir(args.workdir)
     try:
-        return _run(args)
+        return _run(args, images)
     finally:
         lock.close()
 
 
-def _run(args: argparse.Namespace) -> int:
+def _run(args: argparse.Namespace, images: list[Path]) -> int:
     from .cli import main as stage_main
 
-    images = list_images(args.images)
     work: Path = args.workdir
-    work.mkdir(parents=True, exist_ok=True)
     state_path = work / "run.json"
     state = json.loads(state_path.read_text()) if state_path.is_file() else {}
     done: dict = state.get("stages", {})
@@ -325,6 +323,12 @@ def _run(args: argparse.Namespace) -> int:
               "<python>": Path(sys.executable), "<repo>": REPO}  # fmt: skip
     places.update({f"<{name}>": path for name, path in (("geo", args.geo), ("gcp", args.gcp)) if path is not None})
     code_digest = _code_digest()
+
+    def save_state() -> None:  # after every stage, so that an interrupted run resumes after the last one
+        state.update(stages=done, timings=timings, input_digests=digests)
+        with atomic_write(state_path, "w") as handle:
+            json.dump(state, handle, indent=2)
+
     # Known before any stage runs, so that the report stage can say what labelled the images.
     state["labels"] = "truth" if args.truth_labels else f"network {model.name}"
     for number, (name, command, inputs) in enumerate(stages, start=1):
@@ -344,9 +348,7 @@ def _run(args: argparse.Namespace) -> int:
                   "is used as it is", flush=True)  # fmt: skip
             timings[name] = 0.0
             done[name] = {"key": signature, "outputs": _signature(_stamp(outputs, digests)), "imported": True}
-            state.update(stages=done, timings=timings, input_digests=digests)
-            with atomic_write(state_path, "w") as handle:
-                json.dump(state, handle, indent=2)
+            save_state()
             continue
         if name == "segment" and args.segment_size == "auto":
             # Known only once the reconstruction has run; the key holds the value, so a rerun of
@@ -377,9 +379,7 @@ def _run(args: argparse.Namespace) -> int:
         timings[name] = round(time.perf_counter() - began, 2)
         # The key as checked before the stage ran: a stage does not write its own inputs.
         done[name] = {"key": signature, "outputs": _signature(_stamp([p for p in outputs if p.exists()], digests))}
-        state.update(stages=done, timings=timings, input_digests=digests)
-        with atomic_write(state_path, "w") as handle:
-            json.dump(state, handle, indent=2)
+        save_state()
 
     versions = {"debris-twin": __version__}
     for package in ("numpy", "pycolmap", "onnxruntime", "scipy", "plyfile", "laspy", "bpy"):
