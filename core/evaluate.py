@@ -96,17 +96,13 @@ MAX_CAMERA_OFF_M = 1.0  # a camera centre of a run of the site from its true one
 def _check_rendered(sitedir: Path) -> None:
     """A site whose render was interrupted has its truth for every object but photos of only part of the
     site: a run on it would be judged against objects no photo shows (all "missed")."""
-    record_path = sitedir / "truth" / "site.json"
-    if not record_path.is_file():
-        return  # a site made by hand, or by an older renderer: nothing says it is partial
-    try:
-        record = json.loads(record_path.read_text())
-    except ValueError:
-        raise InputError(f"{record_path}: not valid JSON") from None
-    if isinstance(record, dict) and "shots" in record and record.get("complete") is not True:
+    from .site_spec import site_render_complete
+
+    if site_render_complete(sitedir) is False:
         photos = len(list((sitedir / "images").glob("*.jpg")))
-        raise InputError(f"{sitedir}: the site's render is not finished ({photos} of {record.get('images', '?')} "
-                         "photos); run scripts/make_site.py on it again to finish it, then compare")  # fmt: skip
+        views = json.loads((sitedir / "truth" / "site.json").read_text()).get("images", "?")
+        raise InputError(f"{sitedir}: the site's render is not finished ({photos} of {views} photos); run "
+                         "scripts/make_site.py on it again to finish it, then compare")  # fmt: skip
 
 
 def evaluate(workdir: str | os.PathLike[str], sitedir: str | os.PathLike[str], classes: ClassTable | None = None,

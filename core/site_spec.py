@@ -461,6 +461,22 @@ def load_spec(path: str | os.PathLike[str]) -> SiteSpec:
     return parse_spec(data, str(path))
 
 
+def site_render_complete(sitedir: str | os.PathLike[str]) -> bool | None:
+    """Whether make_site finished rendering the site (its truth/site.json says so at the end; objects.json
+    is written first, so an interrupted render has that too). None without such a record: a site made
+    by hand, or by an older renderer."""
+    path = Path(sitedir) / "truth" / "site.json"
+    if not path.is_file():
+        return None
+    try:
+        record = json.loads(path.read_text())
+    except ValueError:
+        raise InputError(f"{path}: not valid JSON") from None
+    if not isinstance(record, dict) or "shots" not in record:
+        return None
+    return record.get("complete") is True
+
+
 def rendered_site_identity(sitedir: str | os.PathLike[str]) -> dict:
     """{"name", "seed"} of a rendered site, as model metadata records the sites it used (not this
     machine's paths): from truth/site.json, else truth/objects.json (which older renders carry

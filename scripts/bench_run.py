@@ -24,6 +24,8 @@ from pathlib import Path
 import numpy as np
 
 from debris_twin.cli import main as cli
+from debris_twin.errors import InputError
+from debris_twin.site_spec import site_render_complete
 
 ROOT = Path(__file__).resolve().parents[1]
 # The seed paper's timings on a GTX 1080 Ti, minutes (its case study, 186 images).
@@ -31,10 +33,10 @@ PAPER_MIN = {"reconstruct": 14, "segment": 2, "depth maps": 9, "project": 16}
 
 
 def _rendered(site: Path) -> bool:
-    """Whether every view of the site is rendered (make_site marks its record complete at the end)."""
+    """Whether every view of the site is rendered; anything else (partial, no record, unreadable) renders."""
     try:
-        return json.loads((site / "truth" / "site.json").read_text()).get("complete") is True
-    except (OSError, ValueError, AttributeError):
+        return site_render_complete(site) is True
+    except InputError:
         return False
 
 
@@ -49,7 +51,7 @@ def main() -> int:
     site = args.site or ROOT / "out" / args.spec.stem
     work = args.workdir or site.parent / f"{site.name}_run{'_truth' if args.truth_labels else ''}"
     out: dict = {"spec": str(args.spec), "site": str(site), "workdir": str(work)}
-    if not _rendered(site):  # objects.json is written first: an interrupted render has it too
+    if not _rendered(site):
         began = time.perf_counter()
         code = subprocess.run([sys.executable, str(ROOT / "scripts" / "make_site.py"), str(args.spec), "-o",
                                str(site)]).returncode  # fmt: skip
