@@ -182,6 +182,24 @@ def test_run_passes_the_reconstruction_options_on(tmp_path, monkeypatch):
     assert [c[0] for c in calls] == ["reconstruct", "project", "measure", "risk", "export", "report"]
 
 
+def _stages_that_write_their_outputs(work, labels, calls):
+    """A stand-in for the stage commands: each records its name and writes what it leaves (run.OUTPUTS),
+    with contents that say who wrote them."""
+    import debris_twin.cli_run as cli_run
+
+    def stage(argv):
+        calls.append(argv[0])
+        for path in cli_run.OUTPUTS[argv[0]](work, labels):
+            path.parent.mkdir(parents=True, exist_ok=True)
+            if path.suffix:
+                path.write_text(argv[0])
+            else:
+                path.mkdir(exist_ok=True)
+        return 0
+
+    return stage
+
+
 def test_stages_rerun_on_new_code_and_on_changed_outputs(tmp_path, monkeypatch):
     import debris_twin.cli as cli
     import debris_twin.cli_run as cli_run
@@ -189,17 +207,7 @@ def test_stages_rerun_on_new_code_and_on_changed_outputs(tmp_path, monkeypatch):
     work, labels = tmp_path / "w", DEMO / "truth" / "labels"
     calls = []
 
-    def stage(argv):  # writes what each stage leaves, with contents that say who wrote them
-        calls.append(argv[0])
-        for path in cli_run.OUTPUTS[argv[0]](work, labels):
-            if path.suffix:
-                path.parent.mkdir(parents=True, exist_ok=True)
-                path.write_text(argv[0])
-            else:
-                path.mkdir(parents=True, exist_ok=True)
-        return 0
-
-    monkeypatch.setattr(cli, "main", stage)
+    monkeypatch.setattr(cli, "main", _stages_that_write_their_outputs(work, labels, calls))
     args = cli.build_parser().parse_args(["run", str(DEMO / "images"), "-o", str(work), "--truth-labels", str(labels),
                                           "--no-render"])  # fmt: skip
 
@@ -220,7 +228,6 @@ def test_run_keeps_an_imported_reconstruction(tmp_path, monkeypatch):
     """A site brought in by import-reconstruction enters at segment: run must not replace the user's own
     reconstruction with a new one, must say so, and must chain on what was imported."""
     import debris_twin.cli as cli
-    import debris_twin.cli_run as cli_run
     from debris_twin.errors import InputError
 
     work, labels = tmp_path / "w", DEMO / "truth" / "labels"
@@ -232,17 +239,7 @@ def test_run_keeps_an_imported_reconstruction(tmp_path, monkeypatch):
     (work / "reconstruction.json").write_text(json.dumps(recon))
     calls = []
 
-    def stage(argv):
-        calls.append(argv[0])
-        for path in cli_run.OUTPUTS[argv[0]](work, labels):
-            path.parent.mkdir(parents=True, exist_ok=True)
-            if path.suffix:
-                path.write_text(argv[0])
-            else:
-                path.mkdir(exist_ok=True)
-        return 0
-
-    monkeypatch.setattr(cli, "main", stage)
+    monkeypatch.setattr(cli, "main", _stages_that_write_their_outputs(work, labels, calls))
     parse = cli.build_parser().parse_args
 
     def rerun(*extra):
