@@ -94,6 +94,7 @@ class MeasureParams:
     max_gap_m: float | None = None  # None: one grid cell
     hidden_margin_m: float = 0.05  # background this far under an object's base is a mismatch (or the noise band)
     hidden_inset_m: float = 0.20  # ... but only this far inside the outline: the stereo smears outlines
+    covered_depth_per_height: float = 0.25  # deeper inside than this x its height (or the inset): no ground
     stray_rise_m: float = 0.10  # a sheet stack's cell top this far (or two bands) over its neighbours' is a stray
     stray_max_points: int = 3  # ... when its band holds no more points than this
     outline_sigma_m: float | None = None  # where the outline is, one sigma; None: from the points' spacing
@@ -484,15 +485,24 @@ def _local_base(site: _Site, win: tuple[slice, slice], footprint: np.ndarray, fx
 
 
 def _hidden_ground(q: np.ndarray, cls: np.ndarray, site: _Site, classes: ClassTable, margin: float) -> np.ndarray:
-    """Background points well inside a debris object's outline and more than `margin` below its base.
+    """Background points inside a debris object's outline that cannot be ground anyone saw.
 
     Nobody can see the ground under a plywood stack. Background points there are stereo
     mismatches of the ground beside it, pushed along their rays under the object, and each one
     would claim a patch of the object's plan for the ground: on the case study's cloud they took
-    7-18 % off the area of every large stack. The base is the ring fit the volume uses. Only the
-    footprint `hidden_inset_m` in from the outline (the cells holding the class's points) counts:
-    the stereo smears outlines outward by up to about that much, and the ground beside an object,
-    however noisy, is real ground that must keep its share of the outline cells.
+    7-18 % off the area of every large stack. So two kinds are left out:
+    - more than `margin` below the object's base (the ring fit the volume uses), `hidden_inset_m`
+      in from the outline (the cells holding the class's points): the stereo smears outlines
+      outward by up to about that much, and the ground beside an object, however noisy, is real
+      ground that must keep its share of the outline cells;
+    - any, deeper inside than `covered_depth_per_height` times the object's height (the 95th
+      percentile of its cells' tops over the base), or the inset if more. The network calls the
+      lower walls of a tall stack background in the oblique views, and those points, at ground
+      level inside the outline, took 10-13 % off the case study's three stacks of 0.7-0.8 m (with
+      the shipped network; -3 to -6 % with this rule). The depth grows with the height because
+      the smear does: a portable toilet's flat plastic roof (2.3 m) spreads up to half a metre
+      wide of its walls in the stereo, and the ground under that margin is real (covered from
+      the inset alone, the toilets came out 28-36 % large with true labels).
     """
     from scipy import ndimage
 
@@ -502,9 +512,14 @@ def _hidden_ground(q: np.ndarray, cls: np.ndarray, site: _Site, classes: ClassTa
     min_cells = params.min_object_area_m2 / (grid.size * grid.size)
     pad = int(math.ceil((params.ring_gap_m + 4 * params.ring_width_m) / grid.size)) + 2
     inset = max(int(round(params.hidden_inset_m / grid.size)), 1)
+    covered = np.zeros(grid.shape, dtype=bool)
     for debris in classes.debris:
+        of_class = cls == debris.id
         occupied = np.zeros(grid.shape, dtype=bool)
-        occupied.ravel()[grid.cell[cls == debris.id]] = True
+        occupied.ravel()[grid.cell[of_class]] = True
+        class_top = np.full(grid.ny * grid.nx, -np.inf)
+        np.maximum.at(class_top, grid.cell[of_class], q[of_class, 2])
+        class_top = class_top.reshape(grid.shape)
         labels, _ = ndimage.label(ndimage.binary_fill_holes(ndimage.binary_closing(occupied, square)), square)
         for k, sl in enumerate(ndimage.find_objects(labels), start=1):
             win = (slice(max(sl[0].start - pad, 0), min(sl[0].stop + pad, grid.ny)),
@@ -512,16 +527,22 @@ def _hidden_ground(q: np.ndarray, cls: np.ndarray, site: _Site, classes: ClassTa
             footprint = labels[win] == k
             if footprint.sum() < min_cells:
                 continue
-            inner = ndimage.binary_erosion(footprint, square, iterations=inset)
-            rows, cols = np.nonzero(inner)
-            fx, fy = grid.centres(rows + win[0].start, cols + win[1].start)
+            frows, fcols = np.nonzero(footprint)
+            fx, fy = grid.centres(frows + win[0].start, fcols + win[1].start)
             heights, _, kind = _local_base(site, win, footprint, fx, fy, debris.name, [])
-            if kind == "local" and len(rows):
+            if kind == "local":
+                inner = ndimage.binary_erosion(footprint, square, iterations=inset)[frows, fcols]
                 window = base[win]
-                window[rows, cols] = np.maximum(window[rows, cols], heights)
+                window[frows[inner], fcols[inner]] = np.maximum(window[frows[inner], fcols[inner]], heights[inner])
+            rise = class_top[win][frows, fcols] - heights
+            rise = rise[np.isfinite(rise)]
+            if len(rise):
+                reach = min(params.covered_depth_per_height * np.percentile(rise, 95) / grid.size, max(footprint.shape))
+                depth = max(inset, int(round(reach)))
+                covered[win] |= ndimage.binary_erosion(footprint, square, iterations=depth)
     ground = np.flatnonzero(cls == 0)
     hidden = np.zeros(len(q), dtype=bool)
-    hidden[ground] = q[ground, 2] < base.ravel()[grid.cell[ground]] - margin
+    hidden[ground] = (q[ground, 2] < base.ravel()[grid.cell[ground]] - margin) | covered.ravel()[grid.cell[ground]]
     return hidden
 
 

@@ -204,8 +204,32 @@ def test_stereo_mismatches_under_a_stack_do_not_eat_its_footprint():
     result = measure_cloud(noisy, CLASSES)
     assert len(result.objects) == 1
     assert result.objects[0].volume_m3 == pytest.approx(stack.envelope_volume, rel=0.03)
-    # The same points taken for ground: the check above is what tells the two apart.
-    trusting = measure_cloud(noisy, CLASSES, MeasureParams(hidden_margin_m=math.inf))
+    # The same points taken for ground (neither rule of _hidden_ground): what tells the two apart.
+    trusting = measure_cloud(noisy, CLASSES, MeasureParams(hidden_margin_m=math.inf, covered_depth_per_height=math.inf))
+    assert trusting.objects[0].volume_m3 < 0.95 * stack.envelope_volume
+
+
+def test_background_under_a_tall_stack_is_not_ground_whatever_its_height():
+    # The network calls the lower walls of a tall stack background in the oblique views: points from
+    # the ground up to a third of the height, inside the outline (on the case study's stacks of
+    # 0.7-0.8 m, about 80 per m2 of the nearest to the plan's cell centres). Not below the base, so
+    # the mismatch test above keeps them, and they took 10-13 % off each of those stacks.
+    stack = SiteObject("box", 4, 0.0, 0.0, 8 * FT, 4 * FT, 0.8, yaw_deg=25.0)
+    site = SyntheticSite((-4.0, 4.0, -3.5, 3.5), [GroundPlane(4.0, 60.0)], [stack])
+    cloud = sample_site(site, spacing=0.02, noise=0.01, seed=3)
+    rng = np.random.default_rng(6)
+    n = int(80 * stack.length * stack.width)
+    depth = MeasureParams().covered_depth_per_height * stack.height + 0.05
+    x, y = _within_plan(stack, n, rng, inset=depth)
+    walls = np.zeros(n, dtype=cloud.points.dtype)
+    walls["x"], walls["y"] = x, y
+    walls["z"] = site.ground_height(x, y) + rng.uniform(-0.02, 0.3, n)
+    noisy = PointCloud(np.concatenate([cloud.points, walls]), cloud.geo)
+
+    result = measure_cloud(noisy, CLASSES)
+    assert len(result.objects) == 1
+    assert result.objects[0].volume_m3 == pytest.approx(stack.envelope_volume, rel=0.03)
+    trusting = measure_cloud(noisy, CLASSES, MeasureParams(covered_depth_per_height=math.inf))
     assert trusting.objects[0].volume_m3 < 0.95 * stack.envelope_volume
 
 
