@@ -38,8 +38,12 @@ th { background: #eee; } td.l, th.l { text-align: left; }
 img { max-width: 100%; } figure { margin: 1em 0; page-break-inside: avoid; }
 figcaption { color: #555; font-size: 0.85em; }
 .grid { display: grid; grid-template-columns: 1fr 1fr; gap: 1em; }
-@media print { body { margin: 0; max-width: none; font-size: 10pt; } h2 { page-break-before: always; }
-  h2.first { page-break-before: avoid; } tr { page-break-inside: avoid; } .grid { grid-template-columns: 1fr 1fr; } }
+thead { display: table-header-group; }
+@media print { body { margin: 0; max-width: none; font-size: 10pt; }
+  h2 { page-break-before: always; page-break-after: avoid; } h2.first, h2.flow { page-break-before: avoid; }
+  tr { page-break-inside: avoid; } .grid { grid-template-columns: 1fr 1fr; }
+  table.ranked { font-size: 7.5pt; } table.ranked td { padding: 0.2em 0.3em; }
+  table.ranked td:not(.l) { white-space: nowrap; } }
 """
 
 
@@ -259,9 +263,12 @@ def write_report(workdir: str | os.PathLike[str], out: str | os.PathLike[str] | 
                      "loose material, are not looked for. Walk the site before the storm.</div>")  # fmt: skip
     parts.append("<p>Ranked by the lowest hurricane category at which the object becomes airborne, then by its "
                  "kinetic energy at category 3. Tie down, weigh down, bring inside or remove.</p>")  # fmt: skip
-    parts.append("<table><tr><th>rank</th><th>id</th><th class='l'>what</th><th class='l'>where (local m)</th>"
+    # The header repeats on every printed page of a long list.
+    parts.append("<table class='ranked'><thead><tr><th>rank</th><th>id</th><th class='l'>what</th>"
+                 "<th class='l'>where (local m)</th>"
                  "<th class='l'>lat, lon</th><th>mass kg</th><th>volume m&sup3;</th><th>flies from</th>"
-                 + "".join(f"<th>KE {k[3:-2].replace('cat', 'cat ')}</th>" for k in keys) + "</tr>")  # fmt: skip
+                 + "".join(f"<th>KE {k[3:-2].replace('cat', 'cat ')}</th>" for k in keys)
+                 + "</tr></thead><tbody>")  # fmt: skip
     for rank, r in enumerate(ranked, start=1):
         flies = int(r["flies_from_cat"])
         css = "urgent" if flies in (1, 2) else ("high" if flies == 3 else "")
@@ -274,7 +281,7 @@ def write_report(workdir: str | os.PathLike[str], out: str | os.PathLike[str] | 
             f"<td>{'cat ' + str(flies) if flies else 'above cat 5'} ({float(r['u_flight_mps']):.0f} m/s)</td>"
             + "".join(f"<td>{_energy_text(float(r[k]))}</td>" for k in keys) + "</tr>"
         )
-    parts.append("</table>")
+    parts.append("</tbody></table>")
 
     parts.append("<h2>Totals per class</h2><table><tr><th class='l'>class</th><th>objects</th><th>volume m&sup3;</th>"
                  "<th>mass kg</th></tr>")  # fmt: skip
@@ -315,12 +322,13 @@ def write_report(workdir: str | os.PathLike[str], out: str | os.PathLike[str] | 
                  "</ul>")  # fmt: skip
     cautions = [str(w) for w in meta.get("warnings") or []]
     if cautions:
-        parts.append("<h2>Warnings from the measurement</h2><ul>"
+        parts.append("<h2 class='flow'>Warnings from the measurement</h2><ul>"
                      + "".join(f"<li>{html.escape(w)}</li>" for w in cautions) + "</ul>")  # fmt: skip
     survey = _survey_items(workdir, meta)
     if survey:
-        parts.append("<h2>How good the survey is</h2><ul>" + "".join(f"<li>{item}</li>" for item in survey) + "</ul>")
-    parts.append("<h2>Provenance</h2><table>")
+        parts.append("<h2 class='flow'>How good the survey is</h2><ul>"
+                     + "".join(f"<li>{item}</li>" for item in survey) + "</ul>")  # fmt: skip
+    parts.append("<h2 class='flow'>Provenance</h2><table>")
     provenance = {"work dir": str(workdir), "ground slope (deg)": meta.get("ground_slope_deg"), "objects": len(rows)}
     provenance.update({k: v for k, v in run_info.items() if not isinstance(v, (dict, list))})
     if geo is not None:

@@ -30,6 +30,8 @@ def test_report_is_self_contained_and_ranked(tmp_path, capsys):
     ids = [int(m) for m in re.findall(r"<tr class='[a-z]*'><td>\d+</td><td>(\d+)</td>", table)]
     expected = sorted(rows, key=lambda r: (int(r["flies_from_cat"]) or 99, -float(r["ke_cat3_J"])))
     assert ids == [r["id"] for r in expected]
+    # Printed, a long list runs over pages: its header is a thead, which repeats on each of them.
+    assert re.search(r"<table class='ranked'><thead><tr><th>rank</th>.*?</tr></thead><tbody>\s*<tr class=", table)
     assert "Method and limits" in page and "Provenance" in page
     # The outline's share of every stated error is named, at the size this cloud's spacing gives.
     sigma = read_ply(out / "risk.ply").meta["outline_sigma_m"]
