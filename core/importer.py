@@ -200,10 +200,13 @@ def import_reconstruction(
     warnings: list[str] = []
     workdir.mkdir(parents=True, exist_ok=True)
     sparse = workdir / "sparse"
+    # Model and cloud are written beside the old ones and put in place together at the end, so that
+    # a failure on the way (a full disk while writing the cloud) leaves the previous import whole.
+    staged_sparse = workdir / ".sparse.import"
     info: dict
     if gcp or has_gps:
         options = ReconstructOptions(geo=geo, gcp=gcp, scale_from=scale_from)
-        info = _georeference(model_dir, sparse, infos, positions, options, warnings)
+        info = _georeference(model_dir, staged_sparse, infos, positions, options, warnings)
         sim = Similarity(info["similarity"]["scale"], np.array(info["similarity"]["rotation"]),
                          np.array(info["similarity"]["translation"]))  # fmt: skip
         origin = GeoOrigin(**info["geo"]) if info.get("geo") else None
@@ -245,10 +248,12 @@ def import_reconstruction(
         rec.write_binary(str(tmp))
         with atomic_write(tmp / "geo_origin.json", "w") as handle:
             json.dump({"geo": json.loads(origin.to_json()) if origin else None, "unscaled": unscaled}, handle)
-        _replace_dir(tmp, sparse)
+        _replace_dir(tmp, staged_sparse)
         if dense is not None and code is not None:
             sim = Similarity.identity()  # already shifted above
     n_points = None
+    fused = workdir / "dense" / "fused.ply"
+    staged_cloud = fused.with_name(".fused.import.ply")
     if dense is not None:
         if gcp or has_gps:
             xyz = sim.apply(in_file)  # the model's similarity, so the cloud in the model's frame as it was
@@ -257,8 +262,11 @@ def import_reconstruction(
         fields = {c: dense.points[c] for c in ("red", "green", "blue") if dense.has(c)}
         meta = {"stage": "import-reconstruction", "unscaled": unscaled, "georef": info.get("source"),
                 "scale_sigma": info.get("scale_sigma")}  # fmt: skip
-        write_ply(workdir / "dense" / "fused.ply", PointCloud(make_points(xyz, **fields), origin, meta))
+        write_ply(staged_cloud, PointCloud(make_points(xyz, **fields), origin, meta))
         n_points = len(xyz)
+    _replace_dir(staged_sparse, sparse)
+    if dense is not None:
+        os.replace(staged_cloud, fused)
     report = {
         "imported": {"model": str(model_dir.resolve()), "cloud": str(Path(cloud).resolve()) if cloud else None},
         "versions": _versions(),

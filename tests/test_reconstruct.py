@@ -258,6 +258,37 @@ def test_import_reconstruction_georeferences_a_model(survey, tmp_path):
     assert read_ply(tmp_path / "imp3" / "dense" / "fused.ply").meta["unscaled"] is True
 
 
+def test_an_import_that_fails_on_the_way_leaves_the_previous_one_whole(survey, tmp_path, monkeypatch, capsys):
+    """The model used to be put in place before the cloud was written: a full disk then left a new model
+    beside the old cloud, in another frame."""
+    import debris_twin.importer
+
+    images, work, _ = survey
+    out = tmp_path / "imp"
+    cloud = str(work / "dense" / "fused.ply")
+    assert _main(["import-reconstruction", str(work / "sparse"), "--cloud", cloud, "-o", str(out)]) == 0
+
+    def written() -> dict:
+        return {p.relative_to(out): p.read_bytes() for p in [*(out / "sparse").iterdir(), out / "dense" / "fused.ply"]}
+
+    before = written()
+    # The same cloud, placed by the photos' GPS on the unaligned model: another model in the same place.
+    second = ["import-reconstruction", str(work / "sfm"), "--images", str(images), "--cloud", cloud,
+              "--trust-cloud-frame", "-o", str(out)]  # fmt: skip
+
+    def full_disk(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    with monkeypatch.context() as patch:
+        patch.setattr(debris_twin.importer, "write_ply", full_disk)
+        assert _main(second) != 0
+    assert "error: disk full (outputs written before are kept)" in capsys.readouterr().err
+    assert written() == before
+    # Without the failure the second import does replace them: the check above could tell.
+    assert _main(second) == 0
+    assert (out / "sparse" / "images.bin").read_bytes() != before[Path("sparse") / "images.bin"]
+
+
 def _centres(model: Path) -> dict[str, np.ndarray]:
     from debris_twin.cameras import read_model
 
