@@ -284,9 +284,10 @@ def test_an_import_that_fails_on_the_way_leaves_the_previous_one_whole(survey, t
         assert _main(second) != 0
     assert "error: disk full (outputs written before are kept)" in capsys.readouterr().err
     assert written() == before
-    # Without the failure the second import does replace them: the check above could tell.
+    # Without the failure the second import does replace them (the cloud moves by the GPS fit, the model
+    # may come out the same): the check above could tell.
     assert _main(second) == 0
-    assert (out / "sparse" / "images.bin").read_bytes() != before[Path("sparse") / "images.bin"]
+    assert (out / "dense" / "fused.ply").read_bytes() != before[Path("dense") / "fused.ply"]
 
 
 def _centres(model: Path) -> dict[str, np.ndarray]:
