@@ -530,16 +530,18 @@ def _hidden_ground(q: np.ndarray, cls: np.ndarray, site: _Site, classes: ClassTa
             frows, fcols = np.nonzero(footprint)
             fx, fy = grid.centres(frows + win[0].start, fcols + win[1].start)
             heights, _, kind = _local_base(site, win, footprint, fx, fy, debris.name, [])
+            # Cells in from the outline (the window's edge counts as outside): more than n of them is what
+            # n erosions with the 3 x 3 square keep, for both depths below.
+            cells_in = ndimage.distance_transform_cdt(np.pad(footprint, 1), metric="chessboard")[1:-1, 1:-1]
             if kind == "local":
-                inner = ndimage.binary_erosion(footprint, square, iterations=inset)[frows, fcols]
+                inner = cells_in[frows, fcols] > inset
                 window = base[win]
                 window[frows[inner], fcols[inner]] = np.maximum(window[frows[inner], fcols[inner]], heights[inner])
             rise = class_top[win][frows, fcols] - heights
             rise = rise[np.isfinite(rise)]
             if len(rise):
                 reach = min(params.covered_depth_per_height * np.percentile(rise, 95) / grid.size, max(footprint.shape))
-                depth = max(inset, int(round(reach)))
-                covered[win] |= ndimage.binary_erosion(footprint, square, iterations=depth)
+                covered[win] |= cells_in > max(inset, int(round(reach)))
     ground = np.flatnonzero(cls == 0)
     hidden = np.zeros(len(q), dtype=bool)
     hidden[ground] = (q[ground, 2] < base.ravel()[grid.cell[ground]] - margin) | covered.ravel()[grid.cell[ground]]
