@@ -244,11 +244,10 @@ def import_reconstruction(
             info = {"source": "none"}
             warnings.append("no GPS, control points or CRS: the imported reconstruction is not metric")
         rec.transform(sim.to_pycolmap())
-        tmp = _fresh_dir(sparse.with_name(f".{sparse.name}.tmp"))
-        rec.write_binary(str(tmp))
-        with atomic_write(tmp / "geo_origin.json", "w") as handle:
+        _fresh_dir(staged_sparse)
+        rec.write_binary(str(staged_sparse))
+        with atomic_write(staged_sparse / "geo_origin.json", "w") as handle:
             json.dump({"geo": json.loads(origin.to_json()) if origin else None, "unscaled": unscaled}, handle)
-        _replace_dir(tmp, staged_sparse)
         if dense is not None and code is not None:
             sim = Similarity.identity()  # already shifted above
     n_points = None
