@@ -233,6 +233,14 @@ def _group_stats(
     return cs[starts], median, std, count
 
 
+# An object whose surroundings the cloud does not reach may reach past the cloud itself: a portable
+# toilet at the demo's corner, seen by few photos and those at their edges, is half outside it and
+# measured 59 % small even with its true labels. Cells with no point within the gap are unsurveyed;
+# 16 % of the ring around that toilet is, under 1 % around every other object of the demo, of the
+# case study and of calibration site a.
+UNSURVEYED_GAP_M = 0.25
+UNSURVEYED_RING_M = 1.0
+MAX_UNSURVEYED_SHARE = 0.10
 MIN_GRID_SPACINGS = 1.25  # the finest grid that still measures, in debris-point spacings (see measure_cloud)
 # The whole-site rasters take about 100 bytes a cell: 150 M cells is some 15 GB.
 MAX_GRID_CELLS = 150_000_000
@@ -448,6 +456,7 @@ class _Site:
     plane: Plane
     ground_height: np.ndarray  # (ny, nx) ground surface height, NaN where no ground point
     debris_halo: np.ndarray  # (ny, nx) near any debris: never ground for a ring
+    unsurveyed: np.ndarray  # no point of any class within UNSURVEYED_GAP_M; padded by _ring_pad() cells
     to_site: Callable[[np.ndarray], np.ndarray]  # registered frame -> input coordinates
     outline_sigma: float = 0.0  # m, one sigma of the outline's position (beyond the rasterisation)
     scale_sigma: float = 0.0  # one sigma of the cloud's scale, a fraction
@@ -568,6 +577,23 @@ def _strays_to_neighbours(grid: _Grid, cells: np.ndarray, top: np.ndarray, count
     return np.where(stray, median, top)
 
 
+def _unsurveyed_share(site: _Site, win: tuple[slice, slice], footprint: np.ndarray) -> float:
+    """Share of the cells within UNSURVEYED_RING_M of the footprint (inside the grid) that the cloud does not reach."""
+    from scipy import ndimage
+
+    r = _ring_pad(site.grid.size)
+    # Beyond the grid is beyond the cloud: the padding counts as unsurveyed.
+    padded = np.pad(footprint, r)
+    near = ndimage.distance_transform_edt(~padded) * site.grid.size
+    ring = (near > 0) & (near <= UNSURVEYED_RING_M)
+    around = site.unsurveyed[win[0].start:win[0].stop + 2 * r, win[1].start:win[1].stop + 2 * r]
+    return float(around[ring].mean()) if ring.any() else 0.0
+
+
+def _ring_pad(gs: float) -> int:
+    return int(math.ceil(UNSURVEYED_RING_M / gs)) + 1
+
+
 def _measure_component(
     site: _Site,
     win: tuple[slice, slice],
@@ -593,6 +619,12 @@ def _measure_component(
     fr, fc = np.nonzero(footprint)
     fx, fy = site.grid.centres(fr + win[0].start, fc + win[1].start)
     base, s_base, base_kind = _local_base(site, win, footprint, fx, fy, name, warnings)
+    open_share = _unsurveyed_share(site, win, footprint)
+    if open_share > MAX_UNSURVEYED_SHARE:
+        where = site.to_site(np.array([[fx.mean(), fy.mean(), 0.0]]))[0]
+        warnings.append(f"{name} object near ({where[0]:.1f}, {where[1]:.1f}): {100 * open_share:.0f} % of the ground "
+                        f"within {UNSURVEYED_RING_M:g} m of it holds no point (the edge of the survey, or a hole in "
+                        "the cloud), so part of it may be missing: its volume may be too small")  # fmt: skip
     heights = np.maximum(top_filled[footprint] - base, 0.0)
     weights = cover[footprint]
     weighted = weights * heights
@@ -649,12 +681,16 @@ def measure_cloud(
     occupied_debris = np.zeros(grid.shape, dtype=bool)
     occupied_debris.ravel()[np.unique(grid.cell[~is_ground])] = True
     spacing = debris_spacing(q, is_ground)
+    ground_height = grid.raster(g_cells, g_height)
+    reached = ndimage.binary_dilation(occupied_debris | np.isfinite(ground_height), structure=square,
+                                      iterations=max(1, round(UNSURVEYED_GAP_M / gs)))  # fmt: skip
     site = _Site(
         grid=grid,
         params=params,
         plane=plane,
-        ground_height=grid.raster(g_cells, g_height),
+        ground_height=ground_height,
         debris_halo=ndimage.binary_dilation(occupied_debris, structure=square, iterations=2),
+        unsurveyed=np.pad(~reached, _ring_pad(gs), constant_values=True),
         to_site=lambda p: p @ rot + plane.point + shift,
         outline_sigma=outline_sigma(spacing, params),
         scale_sigma=scale or 0.0,

@@ -1,4 +1,5 @@
 import math
+import re
 
 import numpy as np
 import pytest
@@ -115,6 +116,27 @@ def test_occlusion_gap_inside_a_footprint_is_filled_not_zero():
     obj = next(o for o in result.objects if o.class_name == "plywood" and o.height_m > 0.5)
     assert obj.filled_share > 0.05
     assert obj.volume_m3 == pytest.approx(stack.envelope_volume, rel=0.03)
+
+
+def test_an_object_cut_by_the_edge_of_the_cloud_is_warned_of():
+    site, cloud = standard_site(0.0)
+    stack = site.objects[2]  # 40 sheets
+    assert not [w for w in measure_cloud(cloud, CLASSES).warnings if "holds no point" in w]
+    # The cloud ends across the middle of the stack, as at the demo's corner: nothing east of its centre line.
+    x, y = cloud.xyz[:, 0], cloud.xyz[:, 1]
+    beyond = (x > stack.x) & (x < stack.x + 3.0) & (y < stack.y + 1.5)
+    cut = PointCloud(cloud.points[~beyond], cloud.geo)
+    result = measure_cloud(cut, CLASSES)
+    obj = next(o for o in result.objects if o.class_name == "plywood" and o.height_m > 0.5)
+    assert obj.volume_m3 < 0.7 * stack.envelope_volume  # the harm the warning names
+    (warning,) = [w for w in result.warnings if "holds no point" in w]
+    near = re.match(r"plywood object near \((-?[\d.]+), (-?[\d.]+)\): (\d+) % of the ground within 1 m", warning)
+    assert near and math.hypot(float(near[1]) - obj.x, float(near[2]) - obj.y) < 0.2, warning
+    assert 15 <= int(near[3]) <= 40 and "its volume may be too small" in warning
+    # A hole more than a metre from every object is no object's business.
+    corner = (x < -5.0) & (y < -4.5)
+    assert not [w for w in measure_cloud(PointCloud(cloud.points[~corner], cloud.geo), CLASSES).warnings
+                if "holds no point" in w]  # fmt: skip
 
 
 def test_small_fragments_are_dropped():
