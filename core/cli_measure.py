@@ -16,7 +16,8 @@ from .plyio import PointCloud, read_ply, write_ply
 from .tables import load_classes
 
 # Per-object facts risk needs beyond debris.csv: a rod's length, and volume and mass unrounded.
-OBJECT_EXTRAS = ("id", "class_id", "volume_m3", "mass_kg", "length_m", "width_m", "base", "filled_share")
+OBJECT_EXTRAS = ("id", "class_id", "volume_m3", "mass_kg", "length_m", "width_m", "base", "filled_share",
+                 "unsurveyed_share")
 STALE_AFTER_MEASURE = ("risk.ply", "heatmap_cat*.png", "heatmap_ke.png")
 
 

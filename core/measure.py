@@ -130,6 +130,7 @@ class DebrisObject:
     filled_share: float
     length_m: float  # longest plan dimension (for the flight model of rods)
     width_m: float
+    unsurveyed_share: float = 0.0  # of the ground within UNSURVEYED_RING_M that the cloud does not reach
 
 
 @dataclass
@@ -577,6 +578,11 @@ def _strays_to_neighbours(grid: _Grid, cells: np.ndarray, top: np.ndarray, count
     return np.where(stray, median, top)
 
 
+def may_extend_beyond_cloud(unsurveyed_share: float) -> bool:
+    """Whether so much of an object's surroundings is unsurveyed that part of the object may be too."""
+    return unsurveyed_share > MAX_UNSURVEYED_SHARE
+
+
 def _unsurveyed_share(site: _Site, win: tuple[slice, slice], footprint: np.ndarray) -> float:
     """Share of the cells within UNSURVEYED_RING_M of the footprint (inside the grid) that the cloud does not reach."""
     from scipy import ndimage
@@ -620,7 +626,7 @@ def _measure_component(
     fx, fy = site.grid.centres(fr + win[0].start, fc + win[1].start)
     base, s_base, base_kind = _local_base(site, win, footprint, fx, fy, name, warnings)
     open_share = _unsurveyed_share(site, win, footprint)
-    if open_share > MAX_UNSURVEYED_SHARE:
+    if may_extend_beyond_cloud(open_share):
         where = site.to_site(np.array([[fx.mean(), fy.mean(), 0.0]]))[0]
         warnings.append(f"{name} object near ({where[0]:.1f}, {where[1]:.1f}): {100 * open_share:.0f} % of the ground "
                         f"within {UNSURVEYED_RING_M:g} m of it holds no point (the edge of the survey, or a hole in "
@@ -644,6 +650,7 @@ def _measure_component(
         "height": float(heights.max()),
         "base": base_kind,
         "filled_share": float(weights[filled_flat].sum() / max(weights.sum(), 1e-12)),
+        "unsurveyed_share": open_share,
     }
 
 
@@ -841,6 +848,7 @@ def _result(
                 filled_share=rec["filled_share"],
                 length_m=length,
                 width_m=width,
+                unsurveyed_share=rec["unsurveyed_share"],
             )
         )
     volume_lut = np.zeros(len(records) + 1, dtype=np.float64)

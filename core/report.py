@@ -22,6 +22,7 @@ from .atomic import atomic_write
 from .debris_table import read_table
 from .errors import InputError
 from .georef import LocalFrame, ground_sample
+from .measure import may_extend_beyond_cloud
 from .plyio import GeoOrigin, read_ply
 from .risk import urgency
 from .tables import ClassTable, load_categories, load_classes
@@ -233,6 +234,9 @@ def write_report(workdir: str | os.PathLike[str], out: str | os.PathLike[str] | 
     design = keys[len(keys) // 2] if keys else None  # category 3: the first "major hurricane"
 
     ranked = sorted(rows, key=lambda r: urgency(r["flies_from_cat"], r[design] if design else 0.0))
+    # Objects that may reach past the cloud (measure warns of them too): their volume is likely a lower bound.
+    partial = {o.get("id") for o in meta.get("objects") or []
+               if may_extend_beyond_cloud(float(o.get("unsurveyed_share", 0.0)))}  # fmt: skip
     parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>Wind-borne debris report</title>"
              f"<style>{STYLE}</style></head><body>"]  # fmt: skip
     total_mass = sum(r["mass_kg"] for r in rows)
@@ -273,6 +277,8 @@ def write_report(workdir: str | os.PathLike[str], out: str | os.PathLike[str] | 
         flies = int(r["flies_from_cat"])
         css = "urgent" if flies in (1, 2) else ("high" if flies == 3 else "")
         label = html.escape(classes.by_name(r["class"]).label)
+        if r["id"] in partial:
+            label += "<br><small>at the edge of the survey: may be larger</small>"
         parts.append(
             f"<tr class='{css}'><td>{rank}</td><td>{r['id']}</td><td class='l'>{label}</td>"
             f"<td class='l'>{r['x']:.1f}, {r['y']:.1f}</td>"

@@ -118,7 +118,7 @@ def test_occlusion_gap_inside_a_footprint_is_filled_not_zero():
     assert obj.volume_m3 == pytest.approx(stack.envelope_volume, rel=0.03)
 
 
-def test_an_object_cut_by_the_edge_of_the_cloud_is_warned_of():
+def test_an_object_cut_by_the_edge_of_the_cloud_is_warned_of(tmp_path):
     site, cloud = standard_site(0.0)
     stack = site.objects[2]  # 40 sheets
     assert not [w for w in measure_cloud(cloud, CLASSES).warnings if "holds no point" in w]
@@ -133,6 +133,19 @@ def test_an_object_cut_by_the_edge_of_the_cloud_is_warned_of():
     near = re.match(r"plywood object near \((-?[\d.]+), (-?[\d.]+)\): (\d+) % of the ground within 1 m", warning)
     assert near and math.hypot(float(near[1]) - obj.x, float(near[2]) - obj.y) < 0.2, warning
     assert 15 <= int(near[3]) <= 40 and "its volume may be too small" in warning
+    assert obj.unsurveyed_share == pytest.approx(int(near[3]) / 100, abs=0.006)
+    assert all(o.unsurveyed_share < 0.07 for o in result.objects if o is not obj)  # the girder beside the cut: 0.06
+    # The report marks that object in the list, and no other.
+    from debris_twin.cli import main
+    from debris_twin.plyio import write_ply
+
+    write_ply(tmp_path / "cut.ply", cut)
+    out = tmp_path / "out"
+    assert main(["measure", str(tmp_path / "cut.ply"), "-o", str(out)]) == 0
+    assert main(["risk", str(out)]) == 0 and main(["report", str(out)]) == 0
+    rows = (out / "report.html").read_text().split("<tr")
+    marked = [r for r in rows if "at the edge of the survey: may be larger" in r]
+    assert len(marked) == 1 and f"<td>{obj.id}</td>" in marked[0]
     # A hole more than a metre from every object is no object's business.
     corner = (x < -5.0) & (y < -4.5)
     assert not [w for w in measure_cloud(PointCloud(cloud.points[~corner], cloud.geo), CLASSES).warnings
