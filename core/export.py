@@ -227,6 +227,10 @@ def write_geojson(path: str | os.PathLike[str], rows: list[dict], cloud: PointCl
     instance = np.asarray(cloud.points["instance"])
     on_object = np.flatnonzero(instance > 0)  # a few per cent of a site's points
     instance, xy = instance[on_object], cloud.xyz[on_object, :2]
+    # What measure knows beyond debris.csv and a GIS user needs to read a volume: how much of the
+    # object's surroundings the cloud reaches (an object at the survey's edge may be larger).
+    objects = cloud.meta.get("objects") or []
+    unsurveyed = {o.get("id"): o["unsurveyed_share"] for o in objects if "unsurveyed_share" in o}
     features = []
     for row in rows:
         pts = xy[instance == row["id"]]
@@ -246,6 +250,8 @@ def write_geojson(path: str | os.PathLike[str], rows: list[dict], cloud: PointCl
                     pass
         properties["local_x_m"], properties["local_y_m"] = properties.pop("x"), properties.pop("y")
         properties["local_z_m"] = properties.pop("z")
+        if row["id"] in unsurveyed:
+            properties["unsurveyed_share"] = round(float(unsurveyed[row["id"]]), 4)
         features.append({
             "type": "Feature",
             "geometry": {"type": "Polygon", "coordinates": [np.round(lon_lat, 9).tolist()]},

@@ -77,6 +77,7 @@ def test_geojson_footprints_and_properties(tmp_path, risk_dir):
         assert props["id"] == row["id"] and props["class"] == row["class"]
         assert props["mass_kg"] == pytest.approx(row["mass_kg"])
         assert props["ke_cat3_J"] > 0 and props["flies_from_cat"] in (0, 1, 2, 3, 4, 5)
+        assert props["unsurveyed_share"] == 0.0  # the whole site is sampled around both objects
         # The object's centroid lies inside its footprint polygon, in lon/lat.
         centre = to_lon_lat(cloud.geo, np.array([[row["x"], row["y"]]]), "t")[0]
         from matplotlib.path import Path as Polygon

@@ -1,3 +1,4 @@
+import json
 import math
 import re
 
@@ -137,15 +138,21 @@ def test_an_object_cut_by_the_edge_of_the_cloud_is_warned_of(tmp_path):
     assert all(o.unsurveyed_share < 0.07 for o in result.objects if o is not obj)  # the girder beside the cut: 0.06
     # The report marks that object in the list, and no other.
     from debris_twin.cli import main
-    from debris_twin.plyio import write_ply
+    from debris_twin.plyio import GeoOrigin, write_ply
 
-    write_ply(tmp_path / "cut.ply", cut)
+    write_ply(tmp_path / "cut.ply", PointCloud(cut.points, GeoOrigin(25.76, -80.19, 2.0)))
     out = tmp_path / "out"
     assert main(["measure", str(tmp_path / "cut.ply"), "-o", str(out)]) == 0
     assert main(["risk", str(out)]) == 0 and main(["report", str(out)]) == 0
     rows = (out / "report.html").read_text().split("<tr")
     marked = [r for r in rows if "at the edge of the survey: may be larger" in r]
     assert len(marked) == 1 and f"<td>{obj.id}</td>" in marked[0]
+    # So does the GeoJSON, for the map.
+    assert main(["export", str(out)]) == 0
+    shares = {f["properties"]["id"]: f["properties"]["unsurveyed_share"]
+              for f in json.loads((out / "objects.geojson").read_text())["features"]}  # fmt: skip
+    assert shares[obj.id] == pytest.approx(obj.unsurveyed_share, abs=1e-4)
+    assert max(v for k, v in shares.items() if k != obj.id) < 0.07
     # A hole more than a metre from every object is no object's business.
     corner = (x < -5.0) & (y < -4.5)
     assert not [w for w in measure_cloud(PointCloud(cloud.points[~corner], cloud.geo), CLASSES).warnings
