@@ -584,7 +584,7 @@ def may_extend_beyond_cloud(unsurveyed_share: float) -> bool:
 
 
 def _unsurveyed_share(site: _Site, win: tuple[slice, slice], footprint: np.ndarray) -> float:
-    """Share of the cells within UNSURVEYED_RING_M of the footprint (inside the grid) that the cloud does not reach."""
+    """Share of the cells within UNSURVEYED_RING_M of the footprint that the cloud does not reach."""
     from scipy import ndimage
 
     r = _ring_pad(site.grid.size)
