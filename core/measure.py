@@ -463,6 +463,12 @@ class _Site:
     scale_sigma: float = 0.0  # one sigma of the cloud's scale, a fraction
 
 
+def _object_near(site: _Site, name: str, fx: np.ndarray, fy: np.ndarray) -> str:
+    """How a warning names an object: its class and where its footprint's cells are, in the input's frame."""
+    where = site.to_site(np.array([[fx.mean(), fy.mean(), 0.0]]))[0]
+    return f"{name} object near ({where[0]:.1f}, {where[1]:.1f})"
+
+
 def _local_base(site: _Site, win: tuple[slice, slice], footprint: np.ndarray, fx: np.ndarray, fy: np.ndarray,
                 name: str, warnings: list[str]) -> tuple[np.ndarray, float, str]:  # fmt: skip
     """Base height under each footprint cell, its standard error, and which base was used."""
@@ -487,8 +493,7 @@ def _local_base(site: _Site, win: tuple[slice, slice], footprint: np.ndarray, fx
     kind = params.ground
     if kind == "local":
         kind = "global-fallback"
-        where = site.to_site(np.array([[fx.mean(), fy.mean(), 0.0]]))[0]
-        warnings.append(f"{name} object near ({where[0]:.1f}, {where[1]:.1f}): too little ground around it "
+        warnings.append(f"{_object_near(site, name, fx, fy)}: too little ground around it "
                         "for a local base; used the global plane")  # fmt: skip
     ring_heights = ground_w[ring] if n_ring else np.array([site.plane.rms])
     return np.zeros(len(fx)), float(np.sqrt(np.mean(ring_heights**2))), kind
@@ -627,8 +632,7 @@ def _measure_component(
     base, s_base, base_kind = _local_base(site, win, footprint, fx, fy, name, warnings)
     open_share = _unsurveyed_share(site, win, footprint)
     if may_extend_beyond_cloud(open_share):
-        where = site.to_site(np.array([[fx.mean(), fy.mean(), 0.0]]))[0]
-        warnings.append(f"{name} object near ({where[0]:.1f}, {where[1]:.1f}): {100 * open_share:.0f} % of the ground "
+        warnings.append(f"{_object_near(site, name, fx, fy)}: {100 * open_share:.0f} % of the ground "
                         f"within {UNSURVEYED_RING_M:g} m of it holds no point (the edge of the survey, or a hole in "
                         "the cloud), so part of it may be missing: its volume may be too small")  # fmt: skip
     heights = np.maximum(top_filled[footprint] - base, 0.0)
