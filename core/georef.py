@@ -348,6 +348,20 @@ class Similarity:
         """other after self."""
         return Similarity(other.scale * self.scale, other.R @ self.R, other.scale * other.R @ self.t + other.t)
 
+    def inverse(self) -> Similarity:
+        Rt = self.R.T
+        return Similarity(1.0 / self.scale, Rt, -(Rt @ self.t) / self.scale)
+
+    def close_to(self, other: Similarity) -> bool:
+        """The same transform up to float rounding (as written to and read back from JSON)."""
+        return bool(np.isclose(self.scale, other.scale, rtol=1e-12, atol=0.0) and np.allclose(self.R, other.R, rtol=0,
+                    atol=1e-12) and np.allclose(self.t, other.t, rtol=1e-12, atol=1e-9))  # fmt: skip
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Similarity:
+        return cls(float(d["scale"]), np.asarray(d["rotation"], np.float64).reshape(3, 3),
+                   np.asarray(d["translation"], np.float64).reshape(3))  # fmt: skip
+
     def to_pycolmap(self):  # noqa: ANN201 (pycolmap is imported lazily)
         import pycolmap
 

@@ -179,6 +179,22 @@ def _check_header(path: Path) -> None:
         )
 
 
+def read_ply_meta(path: str | os.PathLike[str]) -> dict:
+    """The debris_twin metadata of a PLY from its header alone ({} when it has none)."""
+    path = Path(path)
+    _check_header(path)
+    with open(path, "rb") as handle:
+        head = handle.read(_MAX_HEADER_BYTES)
+    for raw in head[: head.find(b"end_header")].decode("ascii", errors="replace").splitlines():
+        words = raw.strip().split(" ", 2)
+        if len(words) == 3 and words[0] == "comment" and words[1] == META_TAG:
+            try:
+                return json.loads(words[2])
+            except ValueError:
+                raise InputError(f"{path}: unreadable {META_TAG} comment") from None
+    return {}
+
+
 def read_ply(path: str | os.PathLike[str]) -> PointCloud:
     """Read the 'vertex' element of a PLY file with all its properties and the georeference."""
     from plyfile import PlyData

@@ -12,6 +12,16 @@ checksums, options, the stage before) are unchanged, so an interrupted run resum
                or COLMAP's CUDA PatchMatch)              WORKDIR/dense/depth_maps -> stereo/depth_maps
     fusion     pycolmap.stereo_fusion                    WORKDIR/dense/fused.ply
 
+dense/ is in the georeferenced frame, like sparse/ (depths in metres), but undistortion and stereo
+depend on the SfM model alone: when only the georeference changes (control points added after a
+GPS-only run, another geo.txt, --scale-from), dense/sparse, the depth maps and the fused cloud are
+moved into the new frame (each records the frame it is in, FRAME_FILE or the cloud's metadata) in
+seconds, instead of stereo and fusion running again. Every stereo and fusion criterion is in pixels,
+angles or depth ratios, so a fresh run in the new frame gives the same: its depth maps agree with the
+moved ones to 1e-7 (the demo site, GPS after control points). Its fusion does not give the same points:
+pycolmap fuses in single precision, and any change of frame, a shift of 5 m included, changes about
+1 % of the points (all of them equally good), as does a second run with several threads.
+
 WORKDIR/reconstruction.json is rewritten after every stage with the options, versions, per-stage
 time and peak memory, the registered images and the rejected ones with why.
 
@@ -67,6 +77,7 @@ MATCHERS = ("auto", "exhaustive", "spatial", "sequential")
 MAPPERS = ("incremental", "global")
 DENSE_MODES = ("auto", "cpu", "cuda", "off")
 EXHAUSTIVE_UP_TO = 60  # images; beyond, pairs grow quadratically and GPS neighbours are enough
+DENSE_SIZE_KEPT = 0.05  # a dense size within this share of the one the workspace has is kept (see reconstruct)
 MIN_IMAGES = 3
 
 
@@ -200,6 +211,20 @@ class Stages:
     def close(self) -> None:
         self.bar.close()
 
+    def _stamp(self, name: str) -> dict:
+        try:
+            return json.loads((self.workdir / ".stages" / f"{name}.json").read_text())
+        except (OSError, ValueError):
+            return {}
+
+    def last_result(self, name: str) -> dict:
+        """The result of the last finished run of stage `name`, whatever its inputs were ({} if none)."""
+        return dict(self._stamp(name).get("result", {}))
+
+    def is_current(self, name: str, key: dict) -> bool:
+        """Whether stage `name` last finished with `key` (its outputs may since have been removed)."""
+        return self._stamp(name).get("key") == _hash(key)
+
     def run(self, name: str, key: dict, outputs: list[Path], fn: Callable[[], dict]) -> tuple[str, dict]:
         """Run `fn` unless this stage's stamp says it ran with `key`; returns (the key later stages chain
         on, its result).
@@ -214,10 +239,7 @@ class Stages:
         self.bar.update(0)
         stamp_path = self.workdir / ".stages" / f"{name}.json"
         if stamp_path.is_file() and all(p.exists() for p in outputs):
-            try:
-                stamp = json.loads(stamp_path.read_text())
-            except ValueError:
-                stamp = {}
+            stamp = self._stamp(name)
             if stamp.get("key") == digest:
                 self.report["stages"][name] = {**stamp.get("timing", {}), "skipped": True}
                 self.on_change()
@@ -258,6 +280,72 @@ def _fresh_dir(path: Path) -> Path:
         shutil.rmtree(path)
     path.mkdir(parents=True)
     return path
+
+
+# The dense workspace is made in the frame of one georeference. Its parts record which (the similarity
+# from sfm/ to their coordinates), so that a new georeference of the same SfM model moves them instead
+# of running stereo and fusion again (see the module docstring). Each part moves atomically on its own,
+# so an interruption leaves every part in a frame it names.
+FRAME_FILE = "frame.json"
+
+
+def _read_frame(directory: Path) -> Similarity | None:
+    try:
+        return Similarity.from_dict(json.loads((directory / FRAME_FILE).read_text())["similarity"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def _write_frame(directory: Path, frame: Similarity) -> None:
+    with atomic_write(directory / FRAME_FILE, "w") as handle:
+        json.dump({"similarity": frame.to_dict(), "of": "sfm/"}, handle)
+
+
+def _reframe_model(model_dir: Path, frame: Similarity) -> bool:
+    """Move the COLMAP model in `model_dir` into `frame`; False when its own frame is not recorded."""
+    import pycolmap
+
+    current = _read_frame(model_dir)
+    if current is None:
+        return False
+    if current.close_to(frame):
+        return True
+    rec = pycolmap.Reconstruction(str(model_dir))
+    rec.transform(current.inverse().then(frame).to_pycolmap())
+    tmp = _fresh_dir(model_dir.with_name(f".{model_dir.name}.reframe"))
+    rec.write_binary(str(tmp))
+    _write_frame(tmp, frame)
+    _replace_dir(tmp, model_dir)
+    return True
+
+
+def _reframe_stereo(stereo: Path, key: str, frame: Similarity) -> None:
+    """Move the finished (or partial) depth maps of the stereo run `key` into `frame`: depths along the
+    optical axis scale with it; normals, in the camera frame, do not. Maps of another run are left for
+    `_stereo` to clear."""
+    from .mvs import read_colmap_array, write_colmap_array
+
+    key_file = stereo / ".stereo_key"
+    current = _read_frame(stereo)
+    if current is None or current.close_to(frame) or not (key_file.is_file() and key_file.read_text() == key):
+        return
+    factor = np.float32(frame.scale / current.scale)
+    tmp = _fresh_dir(stereo.with_name(f".{stereo.name}.reframe"))
+    for path in sorted(stereo.rglob("*")):
+        target = tmp / path.relative_to(stereo)
+        if path.is_dir():
+            target.mkdir(parents=True, exist_ok=True)
+        elif path.name == FRAME_FILE and path.parent == stereo:
+            continue
+        elif path.parent.name == "depth_maps" and path.suffix == ".bin":
+            write_colmap_array(target, read_colmap_array(path) * factor)
+        else:
+            try:
+                os.link(path, target)  # same disk: no copy of the normal maps
+            except OSError:
+                shutil.copy2(path, target)
+    _write_frame(tmp, frame)
+    _replace_dir(tmp, stereo)
 
 
 def _quiet_pycolmap(verbose: bool) -> None:
@@ -632,7 +720,18 @@ def choose_dense_size(options: ReconstructOptions, gsd: dict, unscaled: bool) ->
     return int(max(min(full, 400), round(full * scale)))
 
 
-def _undistort(sparse: Path, image_dir: Path, dense: Path, size: int) -> dict:
+def kept_dense_size(size: int, options: ReconstructOptions, earlier: dict, mapping_key: str) -> int:
+    """The dense size the workspace already has when it was made from the same SfM model and `size` is within
+    DENSE_SIZE_KEPT of it: a new georeference moves the GSD by a percent or so, and a new size would mean a
+    new stereo. An explicit --dense-size is taken as it is."""
+    before = int(earlier.get("dense_size") or 0)
+    same_model = options.dense_size is None and earlier.get("mapping") == mapping_key
+    if same_model and abs(before - size) <= DENSE_SIZE_KEPT * size:
+        return before
+    return size
+
+
+def _undistort(sparse: Path, image_dir: Path, dense: Path, size: int, frame: Similarity, mapping_key: str) -> dict:
     import pycolmap
 
     tmp = _fresh_dir(dense.with_name(f".{dense.name}.tmp"))
@@ -641,17 +740,20 @@ def _undistort(sparse: Path, image_dir: Path, dense: Path, size: int) -> dict:
     pycolmap.undistort_images(str(tmp), str(sparse), str(image_dir), undistort_options=opts)
     rec = pycolmap.Reconstruction(str(tmp / "sparse"))
     cam = next(iter(rec.cameras.values()))
+    _write_frame(tmp / "sparse", frame)
     _replace_dir(tmp, dense)
-    return {"dense_size": size, "camera": [int(cam.width), int(cam.height)], "images": int(rec.num_reg_images())}
+    return {"dense_size": size, "camera": [int(cam.width), int(cam.height)], "images": int(rec.num_reg_images()),
+            "mapping": mapping_key}  # fmt: skip
 
 
-def _stereo(dense: Path, mode: str, options: ReconstructOptions, key: str, progress: bool) -> dict:
+def _stereo(dense: Path, mode: str, options: ReconstructOptions, key: str, frame: Similarity, progress: bool) -> dict:
     stereo = dense / "stereo"
     key_file = stereo / ".stereo_key"
-    if not (key_file.is_file() and key_file.read_text() == key):
+    if not (key_file.is_file() and key_file.read_text() == key and _read_frame(stereo) is not None):
         # Maps from other settings must not be mistaken for finished views of this run.
         for sub in ("depth_maps", "normal_maps"):
             _fresh_dir(stereo / sub)
+        _write_frame(stereo, frame)
         with atomic_write(key_file, "w") as handle:
             handle.write(key)
     if mode == "cuda":
@@ -679,10 +781,21 @@ def _stereo(dense: Path, mode: str, options: ReconstructOptions, key: str, progr
     return stats
 
 
-def _fuse(dense: Path, options: ReconstructOptions, geo: GeoOrigin | None, meta: dict) -> dict:
+def _fuse(dense: Path, options: ReconstructOptions, geo: GeoOrigin | None, meta: dict, frame: Similarity,
+          fused_from: str) -> dict:  # fmt: skip
+    """dense/fused.ply in `frame`: the cloud already there moved into it when it was fused from the same
+    maps with the same settings (`fused_from`), else pycolmap's fusion."""
     import pycolmap
     from plyfile import PlyData
 
+    meta = {**meta, "fused_from": fused_from, "sfm_frame": frame.to_dict()}
+    old = _fused_from(dense / "fused.ply", fused_from)
+    if old is not None:
+        cloud, old_frame = old
+        xyz = old_frame.inverse().then(frame).apply(cloud.xyz)
+        points = make_points(xyz, red=cloud.points["red"], green=cloud.points["green"], blue=cloud.points["blue"])
+        write_ply(dense / "fused.ply", PointCloud(points, geo, meta))
+        return {"points": int(len(xyz)), "moved_from_earlier_georef": True}
     opts = pycolmap.StereoFusionOptions()
     opts.min_num_pixels = options.fusion_min_pixels
     opts.max_reproj_error = options.fusion_max_reproj_error
@@ -705,6 +818,19 @@ def _fuse(dense: Path, options: ReconstructOptions, geo: GeoOrigin | None, meta:
                          blue=np.asarray(v["blue"], np.uint8))  # fmt: skip
     write_ply(dense / "fused.ply", PointCloud(points, geo, meta))
     return {"points": int(len(xyz))}
+
+
+def _fused_from(path: Path, fused_from: str) -> tuple[PointCloud, Similarity] | None:
+    """The cloud at `path` and the frame it is in, if it was fused from `fused_from`."""
+    from .plyio import read_ply, read_ply_meta
+
+    try:
+        if not path.is_file() or read_ply_meta(path).get("fused_from") != fused_from:
+            return None
+        cloud = read_ply(path)
+        return cloud, Similarity.from_dict(cloud.meta["sfm_frame"])
+    except (DebrisTwinError, KeyError, TypeError, ValueError):
+        return None  # unreadable: fuse it again
 
 
 # --- Driver ----------------------------------------------------------------------------------------
@@ -876,22 +1002,33 @@ def reconstruct(images_dir: str | os.PathLike[str], workdir: str | os.PathLike[s
                 f"{image_dir}: dense reconstruction needs 2 or more registered images, got {len(registered)}"
             )
         dense = workdir / "dense"
-        size = choose_dense_size(options, georef.get("gsd", {}), unscaled)
-        k_und, und = stages.run("undistort", {"up": k_geo, "size": size}, [dense / "sparse", dense / "images"],
-                                lambda: _undistort(sparse, image_dir, dense, size))  # fmt: skip
+        frame = Similarity.from_dict(georef["similarity"])
+        size = kept_dense_size(choose_dense_size(options, georef.get("gsd", {}), unscaled), options,
+                               stages.last_result("undistort"), k_map)  # fmt: skip
+        # Undistortion and stereo depend on the SfM model, not on its georeference: the workspace moves
+        # into a new one (FRAME_FILE), and a model it cannot move (no record of its frame) is made again.
+        und_key = {"up": k_map, "size": size, "frames": 1}  # (workspaces from before frames were recorded: redone)
+        if stages.is_current("undistort", und_key) and not _reframe_model(dense / "sparse", frame):
+            shutil.rmtree(dense / "sparse", ignore_errors=True)
+        k_und, und = stages.run("undistort", und_key, [dense / "sparse", dense / "images"],
+                                lambda: _undistort(sparse, image_dir, dense, size, frame, k_map))  # fmt: skip
         report["dense"] = {"size": und["camera"], "mode": dense_mode}
         stereo_key = {"up": k_und, "mode": dense_mode, "mvs": options.mvs.to_dict() if dense_mode == "cpu" else None}
+        _reframe_stereo(dense / "stereo", _hash(stereo_key), frame)
         k_st, stereo = stages.run("stereo", stereo_key, [dense / "stereo" / "depth_maps"],
-                                  lambda: _stereo(dense, dense_mode, options, _hash(stereo_key), progress))  # fmt: skip
+                                  lambda: _stereo(dense, dense_mode, options, _hash(stereo_key), frame,
+                                                  progress))  # fmt: skip
         report["dense"]["stereo"] = {k: v for k, v in stereo.items() if k != "views"}
         # The scale's sigma travels with the cloud so that measure can state each volume's error in full.
         meta = {"stage": "reconstruct", "unscaled": unscaled, "georef": georef.get("source"),
                 "registered": len(registered), "scale_sigma": georef.get("scale_sigma")}  # fmt: skip
-        fusion_key = {"up": k_st, "geo": georef.get("geo"), "meta": meta,
-                      "opts": [options.fusion_min_pixels, options.fusion_max_reproj_error,
-                               options.fusion_max_depth_error,
-                               options.fusion_max_normal_error]}  # fmt: skip
-        _, fused = stages.run("fusion", fusion_key, [dense / "fused.ply"], lambda: _fuse(dense, options, geo, meta))
+        fusion_opts = [options.fusion_min_pixels, options.fusion_max_reproj_error, options.fusion_max_depth_error,
+                       options.fusion_max_normal_error]  # fmt: skip
+        fused_from = _hash({"up": k_st, "opts": fusion_opts})
+        fusion_key = {"up": k_st, "geo": georef.get("geo"), "meta": meta, "frame": georef["similarity"],
+                      "opts": fusion_opts}  # fmt: skip
+        _, fused = stages.run("fusion", fusion_key, [dense / "fused.ply"],
+                              lambda: _fuse(dense, options, geo, meta, frame, fused_from))  # fmt: skip
         report["dense"]["points"] = fused["points"]
         save()
         result.fused = dense / "fused.ply"
@@ -908,4 +1045,5 @@ def with_options(options: ReconstructOptions, **changes: object) -> ReconstructO
     return replace(options, mvs=replace(options.mvs, **mvs), **rest)
 
 
-__all__ = ["ReconstructOptions", "ReconstructionResult", "Rejected", "reconstruct", "choose_dense_size"]
+__all__ = ["ReconstructOptions", "ReconstructionResult", "Rejected", "reconstruct", "choose_dense_size",
+           "kept_dense_size"]

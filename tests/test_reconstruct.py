@@ -172,6 +172,7 @@ def test_rerun_skips_unchanged_stages(survey):
 
 def test_fusion_of_empty_depth_maps_is_an_error(survey, tmp_path):
     from debris_twin.errors import DebrisTwinError
+    from debris_twin.georef import Similarity
     from debris_twin.mvs import write_colmap_array
     from debris_twin.reconstruct import _fuse
 
@@ -181,7 +182,7 @@ def test_fusion_of_empty_depth_maps_is_an_error(survey, tmp_path):
     for path in (dense / "stereo" / "depth_maps").glob("*.geometric.bin"):
         write_colmap_array(path, np.zeros_like(read_colmap_array(path)))
     with pytest.raises(DebrisTwinError, match=r"depth_maps: stereo fusion found no point"):
-        _fuse(dense, FAST, None, {})
+        _fuse(dense, FAST, None, {}, Similarity.identity(), "maps never fused")
     assert not (dense / "fused.ply").exists() or (dense / "fused.ply").read_bytes() == (
         work / "dense" / "fused.ply").read_bytes()  # fmt: skip
 

@@ -17,7 +17,8 @@ import pytest
 from scipy.spatial import cKDTree
 
 from debris_twin.cameras import read_model
-from debris_twin.georef import LocalFrame
+from debris_twin.georef import LocalFrame, umeyama
+from debris_twin.mvs import read_colmap_array
 from debris_twin.plyio import read_ply
 from debris_twin.reconstruct import ReconstructOptions, reconstruct, with_options
 
@@ -128,15 +129,41 @@ def test_dense_points_on_true_surfaces(site):
     assert np.mean(dq < 0.10) > 0.88, np.mean(dq < 0.10)
 
 
-def test_gps_alone_is_as_good_as_its_noise(site):
-    tmp, truth, truth_views, _ = site
+def _camera_centres(model: Path) -> dict[str, np.ndarray]:
+    return {v.name: v.center for v in read_model(model)}
+
+
+def test_gps_alone_is_as_good_as_its_noise_and_moves_the_dense_cloud(site):
+    tmp, truth, truth_views, gcp_result = site
     copy = tmp / "gps_only"
-    shutil.copytree(tmp / "work", copy, ignore=shutil.ignore_patterns("dense"))
-    result = reconstruct(SITE / "images", copy, with_options(ReconstructOptions(), geo=str(SITE / "geo.txt"),
-                                                             dense="off"))  # fmt: skip
-    assert result.report["stages"]["mapping"]["skipped"] and result.report["georef"]["source"] == "geo.txt"
+    shutil.copytree(tmp / "work", copy, symlinks=True)
+    result = reconstruct(SITE / "images", copy, with_options(ReconstructOptions(), geo=str(SITE / "geo.txt")))
+    stages = result.report["stages"]
+    assert stages["mapping"]["skipped"] and result.report["georef"]["source"] == "geo.txt"
     err, scale = _centres(copy, result.geo, truth_views, truth)
     # 0.5 m noise per axis: the fit's residual is about the noise, the centres a fraction of it.
     assert 0.6 < result.report["georef"]["rms_m"] < 1.2
     assert np.median(err) < 0.5, err
     assert abs(scale - 1) < 0.02, scale
+    # Only the georeference changed: the dense workspace and cloud were moved into the new frame, not made
+    # again. Point for point, the cloud is the control-point run's under the similarity of the two runs'
+    # camera centres (each in its own frame), and the dense model's cameras are the new sparse model's.
+    assert stages["undistort"]["skipped"] and stages["stereo"]["skipped"] and not stages["fusion"]["skipped"]
+    assert stages["fusion"]["seconds"] < 5
+    old_c, new_c = _camera_centres(tmp / "work" / "sparse"), _camera_centres(copy / "sparse")
+    names = sorted(new_c)
+    sim = umeyama(np.array([old_c[n] for n in names]), np.array([new_c[n] for n in names]))
+    old_cloud, new_cloud = read_ply(tmp / "work" / "dense" / "fused.ply"), read_ply(copy / "dense" / "fused.ply")
+    assert len(new_cloud) == len(old_cloud) == result.report["dense"]["points"]
+    assert new_cloud.geo == result.geo and new_cloud.geo != gcp_result.geo
+    assert new_cloud.meta["georef"] == "geo.txt" and new_cloud.meta["scale_sigma"] is not None
+    moved = np.linalg.norm(sim.apply(old_cloud.xyz) - new_cloud.xyz, axis=1)
+    assert moved.max() < 1e-3, moved.max()
+    assert np.abs(sim.scale - 1) > 1e-4  # a real change of frame, not the same one
+    dense_c = _camera_centres(copy / "dense" / "sparse")
+    assert max(np.linalg.norm(dense_c[n] - new_c[n]) for n in names) < 1e-6
+    name = names[0] + ".geometric.bin"
+    before = read_colmap_array(tmp / "work" / "dense" / "stereo" / "depth_maps" / name)
+    after = read_colmap_array(copy / "dense" / "depth_maps" / name)
+    valid = before > 0
+    assert np.array_equal(valid, after > 0) and np.allclose(after[valid], before[valid] * sim.scale, rtol=1e-6)

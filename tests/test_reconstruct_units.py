@@ -471,3 +471,68 @@ def test_an_imported_cloud_must_lie_on_the_model(move, refused):
     else:
         with pytest.raises(InputError, match=rf"cloud.laz: .*{refused}"):
             check_cloud_on_model(rec, moved, Path("cloud.laz"), grey)
+
+
+def test_depth_maps_move_into_a_new_frame_and_only_those_of_this_stereo_run(tmp_path):
+    from debris_twin.reconstruct import FRAME_FILE, _read_frame, _reframe_stereo, _write_frame
+
+    stereo = tmp_path / "stereo"
+    (stereo / "depth_maps").mkdir(parents=True)
+    (stereo / "normal_maps").mkdir()
+    rng = np.random.default_rng(3)
+    depth = np.where(rng.random((6, 8)) < 0.8, rng.uniform(10, 30, (6, 8)), 0).astype(np.float32)
+    normals = rng.normal(size=(6, 8, 3)).astype(np.float32)
+    write_colmap_array(stereo / "depth_maps" / "a.jpg.photometric.bin", depth)
+    write_colmap_array(stereo / "depth_maps" / "a.jpg.geometric.bin", depth)
+    write_colmap_array(stereo / "normal_maps" / "a.jpg.geometric.bin", normals)
+    (stereo / ".stereo_key").write_text("run-1")
+    old = Similarity(2.5, np.eye(3), np.array([1.0, 2.0, 3.0]))
+    angle = 0.4
+    rot = np.array([[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]])
+    new = Similarity(2.5 * 0.98, rot, np.array([-4.0, 0.5, 7.0]))
+    _write_frame(stereo, old)
+    # Maps of another stereo run are left alone (that run clears them).
+    _reframe_stereo(stereo, "run-2", new)
+    assert _read_frame(stereo).close_to(old)
+    assert np.array_equal(read_colmap_array(stereo / "depth_maps" / "a.jpg.geometric.bin"), depth)
+    _reframe_stereo(stereo, "run-1", new)
+    assert _read_frame(stereo).close_to(new) and not _read_frame(stereo).close_to(old)
+    for kind in ("photometric", "geometric"):
+        moved = read_colmap_array(stereo / "depth_maps" / f"a.jpg.{kind}.bin")
+        assert np.array_equal(moved > 0, depth > 0)
+        np.testing.assert_allclose(moved, depth * np.float32(0.98), rtol=1e-6)
+    assert np.array_equal(read_colmap_array(stereo / "normal_maps" / "a.jpg.geometric.bin"), normals)
+    assert (stereo / ".stereo_key").read_text() == "run-1"
+    assert not any(p.name.endswith(".reframe") for p in tmp_path.iterdir())
+    # Moving again into the same frame changes nothing; so does a frame file that cannot be read.
+    before = (stereo / "depth_maps" / "a.jpg.geometric.bin").read_bytes()
+    _reframe_stereo(stereo, "run-1", new)
+    (stereo / FRAME_FILE).write_text("{")
+    _reframe_stereo(stereo, "run-1", old)
+    assert (stereo / "depth_maps" / "a.jpg.geometric.bin").read_bytes() == before
+
+
+def test_similarity_inverse_and_json_round_trip():
+    rng = np.random.default_rng(5)
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    sim = Similarity(1.7, q * np.sign(np.linalg.det(q)), rng.normal(size=3) * 100)
+    x = rng.normal(size=(10, 3)) * 50
+    np.testing.assert_allclose(sim.inverse().apply(sim.apply(x)), x, atol=1e-9)
+    np.testing.assert_allclose(sim.then(sim.inverse()).apply(x), x, atol=1e-9)
+    import json
+
+    back = Similarity.from_dict(json.loads(json.dumps(sim.to_dict())))
+    assert back.close_to(sim) and not back.close_to(Similarity(1.7 * (1 + 1e-9), back.R, back.t))
+
+
+@pytest.mark.parametrize(("size", "earlier", "mapping", "dense_size", "expected"), [
+    (1586, {"dense_size": 1600, "mapping": "m1"}, "m1", None, 1600),  # same model, GSD moved 0.9 %: kept
+    (1480, {"dense_size": 1600, "mapping": "m1"}, "m1", None, 1480),  # 8 % away: the new size
+    (1586, {"dense_size": 1600, "mapping": "m0"}, "m1", None, 1586),  # another SfM model
+    (1586, {}, "m1", None, 1586),  # no workspace yet
+    (1586, {"dense_size": 1600, "mapping": "m1"}, "m1", 1586, 1586),  # asked for
+])  # fmt: skip
+def test_a_new_georeference_keeps_the_dense_size_it_barely_moves(size, earlier, mapping, dense_size, expected):
+    from debris_twin.reconstruct import kept_dense_size
+
+    assert kept_dense_size(size, ReconstructOptions(dense_size=dense_size), earlier, mapping) == expected
