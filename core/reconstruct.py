@@ -17,8 +17,9 @@ depend on the SfM model alone: when only the georeference changes (control point
 GPS-only run, another geo.txt, --scale-from), dense/sparse, the depth maps and the fused cloud are
 moved into the new frame (each records the frame it is in, FRAME_FILE or the cloud's metadata) in
 seconds, instead of stereo and fusion running again. Every stereo and fusion criterion is in pixels,
-angles or depth ratios, so a fresh run in the new frame gives the same: its depth maps agree with the
-moved ones to 1e-7 (the demo site, GPS after control points). Its fusion does not give the same points:
+angles or depth ratios, so a fresh run in the new frame gives the same: on the demo site (GPS after
+control points) its depth maps differ from the moved ones by 6e-8 of the depth (median), and 0.003 %
+of the pixels differ in whether they have one. Its fusion does not give the same points:
 pycolmap fuses in single precision, and any change of frame, a shift of 5 m included, changes about
 1 % of the points (all of them equally good), as does a second run with several threads.
 
