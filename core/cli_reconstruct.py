@@ -41,6 +41,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "(default %(default)s)")  # fmt: skip
     p.add_argument("--dense-size", type=int, default=None, metavar="PX",
                    help="longest side of the dense images (default: a ground sample distance of half --target-grid)")
+    p.add_argument("--fusion-memory", type=float, default=None, metavar="GB",
+                   help="memory fusion may take; beyond it the site is fused in tiles, each with the views that see "
+                   "into it (default: 60 %% of this machine's)")  # fmt: skip
     p.add_argument("--target-grid", type=float, default=d.target_grid, metavar="M",
                    help="measurement grid the dense cloud is made for (default %(default)s m)")  # fmt: skip
     p.add_argument("--geo", type=str, default=None, metavar="GEO_TXT",
@@ -96,7 +99,7 @@ def run_reconstruct(args: argparse.Namespace) -> int:
         geo=args.geo, gcp=args.gcp, scale_from=tuple(args.scale_from) if args.scale_from else None,
         gps_threshold=args.gps_threshold, camera_model=args.camera_model, refine_focal=args.refine_focal,
         allow_mixed_cameras=args.allow_mixed_cameras, seed=args.seed, workers=args.workers,
-        mvs_max_sources=args.mvs_sources,
+        mvs_max_sources=args.mvs_sources, fusion_memory_gb=args.fusion_memory,
     )  # fmt: skip
     result = reconstruct(args.images, args.workdir, options, progress=not args.no_progress, verbose=args.verbose)
     for warning in result.warnings:

@@ -55,6 +55,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--max-image-size", type=int, default=None, help="passed to reconstruct")
     p.add_argument("--dense-size", type=int, default=None, metavar="PX",
                    help="passed to reconstruct: longest side of the dense images (default: from the GSD)")  # fmt: skip
+    p.add_argument("--fusion-memory", type=float, default=None, metavar="GB",
+                   help="passed to reconstruct: memory fusion may take before it works in tiles of the site "
+                   "(default: 60 %% of this machine's)")  # fmt: skip
     p.add_argument("--mapper", choices=("incremental", "global"), default=None, help="passed to reconstruct")
     p.add_argument("--workers", type=int, default=None, metavar="N",
                    help="passed to reconstruct: processes for the CPU stereo (default: one per core)")  # fmt: skip
@@ -283,7 +286,8 @@ def _run(args: argparse.Namespace, images: list[Path]) -> int:
 
     reconstruct = ["reconstruct", str(args.images), "-o", str(work)]
     reconstruct_options = (("--geo", args.geo), ("--gcp", args.gcp), ("--max-image-size", args.max_image_size),
-                           ("--dense-size", args.dense_size), ("--mapper", args.mapper), ("--workers", args.workers))
+                           ("--dense-size", args.dense_size), ("--mapper", args.mapper), ("--workers", args.workers),
+                           ("--fusion-memory", args.fusion_memory))  # fmt: skip
     for flag, value in reconstruct_options:
         if value is not None:
             reconstruct += [flag, str(value)]

@@ -10,7 +10,8 @@ checksums, options, the stage before) are unchanged, so an interrupted run resum
     undistort  pinhole images at the dense size          WORKDIR/dense/images, dense/sparse
     stereo     depth and normal maps (CPU plane sweep,   WORKDIR/dense/stereo/{depth,normal}_maps/
                or COLMAP's CUDA PatchMatch)              WORKDIR/dense/depth_maps -> stereo/depth_maps
-    fusion     pycolmap.stereo_fusion                    WORKDIR/dense/fused.ply
+    fusion     pycolmap.stereo_fusion (in plan tiles     WORKDIR/dense/fused.ply
+               when it would not fit memory)
 
 dense/ is in the georeferenced frame, like sparse/ (depths in metres), but undistortion and stereo
 depend on the SfM model alone: when only the georeference changes (control points added after a
@@ -78,6 +79,11 @@ MATCHERS = ("auto", "exhaustive", "spatial", "sequential")
 MAPPERS = ("incremental", "global")
 DENSE_MODES = ("auto", "cpu", "cuda", "off")
 EXHAUSTIVE_UP_TO = 60  # images; beyond, pairs grow quadratically and GPS neighbours are enough
+# pycolmap's fusion holds the depth, normal, colour and mask of every view it fuses at once: 11.4 GB for the
+# case study's 186 views of 1592 x 1194 (32 bytes a pixel). Beyond the budget it runs in tiles of the site.
+FUSION_BYTES_PER_PIXEL = 32
+FUSION_MEMORY_SHARE = 0.6  # of the machine's memory, when --fusion-memory is not given
+MAX_FUSION_TILES = 64
 DENSE_SIZE_KEPT = 0.05  # a dense size within this share of the one the workspace has is kept (see reconstruct)
 MIN_IMAGES = 3
 
@@ -103,6 +109,7 @@ class ReconstructOptions:
     fusion_max_reproj_error: float = 2.0
     fusion_max_depth_error: float = 0.01
     fusion_max_normal_error: float = 30.0
+    fusion_memory_gb: float | None = None  # fusion in tiles beyond this; None: FUSION_MEMORY_SHARE of the machine's
     seed: int = 0
     workers: int = 0  # stereo processes; 0: one per core. The maps do not depend on it.
     mvs: MvsOptions = field(default_factory=MvsOptions)
@@ -124,6 +131,8 @@ class ReconstructOptions:
             raise InputError(f"max features must be at least 100 per image, got {self.max_features}")
         if not (0 < self.target_grid < 10 and math.isfinite(self.target_grid)):
             raise InputError(f"target grid must be a positive number of metres (under 10), got {self.target_grid}")
+        if self.fusion_memory_gb is not None and not (0 < self.fusion_memory_gb < 1e6):
+            raise InputError(f"fusion memory must be a positive number of GB, got {self.fusion_memory_gb}")
         if self.scale_from is not None:
             check_scale_from(self.scale_from)
 
@@ -783,11 +792,12 @@ def _stereo(dense: Path, mode: str, options: ReconstructOptions, key: str, frame
 
 
 def _fuse(dense: Path, options: ReconstructOptions, geo: GeoOrigin | None, meta: dict, frame: Similarity,
-          fused_from: str) -> dict:  # fmt: skip
+          fused_from: str, progress: bool = False) -> dict:  # fmt: skip
     """dense/fused.ply in `frame`: the cloud already there moved into it when it was fused from the same
-    maps with the same settings (`fused_from`), else pycolmap's fusion."""
+    maps with the same settings (`fused_from`), else pycolmap's fusion, in tiles when it would not fit memory."""
     import pycolmap
     from plyfile import PlyData
+    from tqdm import tqdm
 
     meta = {**meta, "fused_from": fused_from, "sfm_frame": frame.to_dict()}
     old = _fused_from(dense / "fused.ply", fused_from)
@@ -797,19 +807,38 @@ def _fuse(dense: Path, options: ReconstructOptions, geo: GeoOrigin | None, meta:
         points = make_points(xyz, red=cloud.points["red"], green=cloud.points["green"], blue=cloud.points["blue"])
         write_ply(dense / "fused.ply", PointCloud(points, geo, meta))
         return {"points": int(len(xyz)), "moved_from_earlier_georef": True}
-    opts = pycolmap.StereoFusionOptions()
-    opts.min_num_pixels = options.fusion_min_pixels
-    opts.max_reproj_error = options.fusion_max_reproj_error
-    opts.max_depth_error = options.fusion_max_depth_error
-    opts.max_normal_error = options.fusion_max_normal_error
-    raw = dense / ".fused_colmap.ply"
-    pycolmap.stereo_fusion(str(raw), str(dense), workspace_format="COLMAP", input_type="geometric",
-                           options=opts, output_type="PLY")  # fmt: skip
-    with open(raw, "rb") as handle:
-        v = PlyData.read(handle)["vertex"].data
-    raw.unlink()
-    for extra in dense.glob(".fused_colmap.ply*"):
-        extra.unlink()
+    budget = (options.fusion_memory_gb * 2**30 if options.fusion_memory_gb is not None
+              else FUSION_MEMORY_SHARE * physical_memory_bytes())  # fmt: skip
+    footprints = _view_footprints(dense, extents=False)
+    tiles = None
+    if sum(f.pixels for f in footprints) * FUSION_BYTES_PER_PIXEL > budget:
+        footprints = _view_footprints(dense, extents=True)
+        tiles = plan_fusion_tiles(footprints, budget)
+    parts = []
+    for tile in tqdm(tiles or [None], desc="fusion", unit="tile", disable=None if progress and tiles else True,
+                     leave=False):  # fmt: skip
+        opts = pycolmap.StereoFusionOptions()
+        opts.min_num_pixels = options.fusion_min_pixels
+        opts.max_reproj_error = options.fusion_max_reproj_error
+        opts.max_depth_error = options.fusion_max_depth_error
+        opts.max_normal_error = options.fusion_max_normal_error
+        workspace = dense
+        if tile is not None:
+            # A pixel whose point falls outside the box is dropped before it joins any cluster, so each
+            # tile's points are its own; the tile loads only the views that see into it.
+            opts.bounding_box = (tile.low.astype(np.float32), tile.high.astype(np.float32))
+            workspace = _tile_workspace(dense, tile.images)
+        raw = dense / ".fused_colmap.ply"
+        pycolmap.stereo_fusion(str(raw), str(workspace), workspace_format="COLMAP", input_type="geometric",
+                               options=opts, output_type="PLY")  # fmt: skip
+        with open(raw, "rb") as handle:
+            parts.append(PlyData.read(handle)["vertex"].data[["x", "y", "z", "red", "green", "blue"]])
+        raw.unlink()
+        for extra in dense.glob(".fused_colmap.ply*"):
+            extra.unlink()
+    if tiles:
+        shutil.rmtree(dense / ".fusion_tile", ignore_errors=True)
+    v = np.concatenate(parts)
     xyz = np.column_stack([v["x"], v["y"], v["z"]]).astype(np.float64)
     if len(xyz) == 0:
         raise DebrisTwinError(f"{dense / 'stereo' / 'depth_maps'}: stereo fusion found no point that "
@@ -818,7 +847,112 @@ def _fuse(dense: Path, options: ReconstructOptions, geo: GeoOrigin | None, meta:
     points = make_points(xyz, red=np.asarray(v["red"], np.uint8), green=np.asarray(v["green"], np.uint8),
                          blue=np.asarray(v["blue"], np.uint8))  # fmt: skip
     write_ply(dense / "fused.ply", PointCloud(points, geo, meta))
-    return {"points": int(len(xyz))}
+    pixels = sum(f.pixels for f in footprints)
+    return {"points": int(len(xyz)), "tiles": len(tiles) if tiles else 1,
+            "memory_estimate_gb": round(pixels * FUSION_BYTES_PER_PIXEL / 2**30, 2),
+            "memory_budget_gb": round(budget / 2**30, 2)}  # fmt: skip
+
+
+def physical_memory_bytes() -> int:
+    return int(os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+
+
+@dataclass(frozen=True)
+class ViewFootprint:
+    name: str
+    pixels: int  # of its depth map
+    xy_min: np.ndarray  # plan extent of its depths (2,); NaN when it has none
+    xy_max: np.ndarray
+
+
+@dataclass(frozen=True)
+class FusionTile:
+    low: np.ndarray  # (3,) corner of the box whose points are this tile's
+    high: np.ndarray
+    images: list[str]
+
+
+def _view_footprints(dense: Path, extents: bool, stride: int = 8) -> list[ViewFootprint]:
+    """Each view's depth-map size and, with `extents`, its plan extent from every `stride`-th pixel."""
+    import pycolmap
+
+    from .mvs import colmap_array_header, depth_map_path, read_colmap_array
+
+    rec = pycolmap.Reconstruction(str(dense / "sparse"))
+    out = []
+    for image in sorted(rec.images.values(), key=lambda im: im.name):
+        path = depth_map_path(dense, image.name, "geometric")
+        if not path.is_file():
+            continue
+        if not extents:
+            w, h, _, _ = colmap_array_header(path)
+            out.append(ViewFootprint(image.name, w * h, np.full(2, np.nan), np.full(2, np.nan)))
+            continue
+        depth = read_colmap_array(path)
+        cam = rec.cameras[image.camera_id]
+        sub = depth[::stride, ::stride]
+        rows, cols = np.nonzero(sub > 0)
+        lo = hi = np.full(2, np.nan)
+        if len(rows):
+            d = sub[rows, cols].astype(np.float64)
+            # The map may be smaller than the camera (COLMAP's max_image_size): pixel centres in camera pixels.
+            sx, sy = cam.width / depth.shape[1], cam.height / depth.shape[0]
+            u, v = (cols * stride + 0.5) * sx, (rows * stride + 0.5) * sy
+            fx, fy, cx, cy = cam.params[:4]
+            local = np.column_stack([(u - cx) / fx * d, (v - cy) / fy * d, d])
+            pose = image.cam_from_world()
+            R, t = pose.rotation.matrix(), np.asarray(pose.translation)
+            world = (local - t) @ R  # R^T (x - t), row-wise
+            lo, hi = world[:, :2].min(axis=0), world[:, :2].max(axis=0)
+        out.append(ViewFootprint(image.name, int(depth.shape[0] * depth.shape[1]), lo, hi))
+    return out
+
+
+def plan_fusion_tiles(footprints: list[ViewFootprint], budget_bytes: float) -> list[FusionTile] | None:
+    """None when one fusion of every view fits `budget_bytes`; else the coarsest grid of plan tiles whose
+    largest tile (the views that see into it) fits, or, when none of up to MAX_FUSION_TILES does, the one
+    with the smallest largest tile; None again when no tiling saves memory (every view sees the whole site)."""
+    seen = [f for f in footprints if np.isfinite(f.xy_min).all()]
+    if sum(f.pixels for f in footprints) * FUSION_BYTES_PER_PIXEL <= budget_bytes or not seen:
+        return None
+    v_lo = np.array([f.xy_min for f in seen])
+    v_hi = np.array([f.xy_max for f in seen])
+    cost = np.array([f.pixels for f in seen], np.float64) * FUSION_BYTES_PER_PIXEL
+    lo, hi = v_lo.min(axis=0), v_hi.max(axis=0)
+    size = np.maximum(hi - lo, 1e-6)
+    best: tuple[float, list[FusionTile]] | None = None
+    for n in range(2, MAX_FUSION_TILES + 1):
+        nx = max(1, min(n, round(math.sqrt(n * size[0] / size[1]))))
+        ny = math.ceil(n / nx)
+        xs, ys = np.linspace(lo[0], hi[0], nx + 1), np.linspace(lo[1], hi[1], ny + 1)
+        tiles, largest = [], 0.0
+        for i in range(nx):
+            for j in range(ny):
+                inside = ((v_lo[:, 0] <= xs[i + 1]) & (v_hi[:, 0] >= xs[i])
+                          & (v_lo[:, 1] <= ys[j + 1]) & (v_hi[:, 1] >= ys[j]))  # fmt: skip
+                if not inside.any():
+                    continue
+                largest = max(largest, float(cost[inside].sum()))
+                # The outer tiles reach to infinity, so no point is lost beyond the sampled extents.
+                low = np.array([xs[i] if i else -np.inf, ys[j] if j else -np.inf, -np.inf])
+                high = np.array([xs[i + 1] if i < nx - 1 else np.inf, ys[j + 1] if j < ny - 1 else np.inf, np.inf])
+                tiles.append(FusionTile(low, high, [f.name for f, k in zip(seen, inside, strict=True) if k]))
+        if best is None or largest < best[0]:
+            best = (largest, tiles)
+        if largest <= budget_bytes:
+            break
+    assert best is not None
+    return best[1] if best[0] < cost.sum() else None  # no tiling saves anything
+
+
+def _tile_workspace(dense: Path, images: list[str]) -> Path:
+    """A COLMAP workspace that is `dense` with a fusion.cfg of `images` alone (links, no copies)."""
+    ws = _fresh_dir(dense / ".fusion_tile")
+    (ws / "stereo").mkdir()
+    for rel in ("images", "sparse", "stereo/depth_maps", "stereo/normal_maps"):
+        (ws / rel).symlink_to((dense / rel).resolve(), target_is_directory=True)
+    (ws / "stereo" / "fusion.cfg").write_text("".join(f"{name}\n" for name in images))
+    return ws
 
 
 def _fused_from(path: Path, fused_from: str) -> tuple[PointCloud, Similarity] | None:
@@ -1029,8 +1163,9 @@ def reconstruct(images_dir: str | os.PathLike[str], workdir: str | os.PathLike[s
         fusion_key = {"up": k_st, "geo": georef.get("geo"), "meta": meta, "frame": georef["similarity"],
                       "opts": fusion_opts}  # fmt: skip
         _, fused = stages.run("fusion", fusion_key, [dense / "fused.ply"],
-                              lambda: _fuse(dense, options, geo, meta, frame, fused_from))  # fmt: skip
+                              lambda: _fuse(dense, options, geo, meta, frame, fused_from, progress))  # fmt: skip
         report["dense"]["points"] = fused["points"]
+        report["dense"]["fusion_tiles"] = fused.get("tiles", 1)
         save()
         result.fused = dense / "fused.ply"
         return result

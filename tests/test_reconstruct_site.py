@@ -167,3 +167,40 @@ def test_gps_alone_is_as_good_as_its_noise_and_moves_the_dense_cloud(site):
     after = read_colmap_array(copy / "dense" / "depth_maps" / name)
     valid = before > 0
     assert np.array_equal(valid, after > 0) and np.allclose(after[valid], before[valid] * sim.scale, rtol=1e-6)
+
+
+def test_fusion_in_tiles_gives_the_same_cloud(site, tmp_path, monkeypatch):
+    """Fused in four tiles (a pixel whose point falls outside its tile's box is dropped there), the cloud is
+    as dense and as close to the truth as the fusion in one piece, with no point fused twice. Every view of
+    the demo sees most of the site, so the planner would not tile it (no tile would load fewer views); the
+    plan is given here, and `plan_fusion_tiles` is tested on its own in test_reconstruct_units."""
+    from debris_twin import reconstruct as rc
+    from debris_twin.georef import Similarity
+
+    tmp, truth, truth_views, _ = site
+    dense = tmp_path / "dense"
+    dense.mkdir()
+    for part in ("images", "sparse", "stereo"):
+        (dense / part).symlink_to(tmp / "work" / "dense" / part, target_is_directory=True)
+    whole = read_ply(tmp / "work" / "dense" / "fused.ply")
+    centre = np.median(whole.xyz, axis=0)
+    names = sorted(v.name for v in truth_views)
+    inf = np.inf
+    quarters = [rc.FusionTile(np.array([lx, ly, -inf]), np.array([hx, hy, inf]), names)
+                for lx, hx in ((-inf, centre[0]), (centre[0], inf)) for ly, hy in ((-inf, centre[1]), (centre[1], inf))]
+    planned = []
+    monkeypatch.setattr(rc, "plan_fusion_tiles", lambda footprints, budget: planned.append(budget) or quarters)
+    result = rc._fuse(dense, with_options(ReconstructOptions(), fusion_memory_gb=0.3), whole.geo, {},
+                      Similarity.identity(), "tiled")  # fmt: skip
+    # The planner is asked only when one fusion would not fit: 30 maps of 799 x 599 are 0.43 GB.
+    assert planned == [0.3 * 2**30] and result["tiles"] == 4 and result["memory_estimate_gb"] == 0.43
+    tiled = read_ply(dense / "fused.ply")
+    assert len(tiled) == pytest.approx(len(whole), rel=0.03)
+    assert not (dense / ".fusion_tile").exists()
+    d, _ = cKDTree(tiled.xyz).query(tiled.xyz, k=2)
+    assert np.sum(d[:, 1] < 1e-6) < 1e-4 * len(tiled)  # no point fused twice at a tile edge
+    assert min(np.sum((tiled.xyz[:, 0] < centre[0]) == sx) for sx in (True, False)) > 0.2 * len(tiled)
+    Q, cls = truth.xyz, np.asarray(truth.points["class"])
+    cover = [np.mean(cKDTree(_in_truth_frame(c.xyz, c.geo, truth.geo)).query(Q[cls > 0])[0] < 2 * GSD)
+             for c in (whole, tiled)]  # fmt: skip
+    assert abs(cover[1] - cover[0]) < 0.02, cover

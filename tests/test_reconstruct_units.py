@@ -536,3 +536,28 @@ def test_a_new_georeference_keeps_the_dense_size_it_barely_moves(size, earlier, 
     from debris_twin.reconstruct import kept_dense_size
 
     assert kept_dense_size(size, ReconstructOptions(dense_size=dense_size), earlier, mapping) == expected
+
+
+def test_fusion_tiles_fit_the_memory_budget_and_lose_no_view():
+    from debris_twin.reconstruct import FUSION_BYTES_PER_PIXEL, ViewFootprint, plan_fusion_tiles
+
+    # A 10 x 10 grid of views over 100 x 100 m, each seeing 20 x 20 m around its centre.
+    views = [ViewFootprint(f"{i}_{j}", 1000, np.array([10.0 * i - 5, 10.0 * j - 5]),
+                           np.array([10.0 * i + 15, 10.0 * j + 15])) for i in range(10) for j in range(10)]  # fmt: skip
+    total = 100 * 1000 * FUSION_BYTES_PER_PIXEL
+    assert plan_fusion_tiles(views, total) is None
+    tiles = plan_fusion_tiles(views, 0.3 * total)
+    assert tiles is not None and len(tiles) >= 4
+    for tile in tiles:
+        assert len(tile.images) * 1000 * FUSION_BYTES_PER_PIXEL <= 0.3 * total
+        # Every view that sees into the tile is in it, and no other.
+        sees = {v.name for v in views if v.xy_min[0] <= tile.high[0] and v.xy_max[0] >= tile.low[0]
+                and v.xy_min[1] <= tile.high[1] and v.xy_max[1] >= tile.low[1]}  # fmt: skip
+        assert set(tile.images) == sees
+    # The boxes tile the plane: any point is in exactly one (edges aside), the far outside included.
+    for x, y in [(-1e6, 3.0), (33.3, 66.6), (1e6, 1e6), (50.01, -7.0)]:
+        inside = [t for t in tiles if t.low[0] <= x <= t.high[0] and t.low[1] <= y <= t.high[1]]
+        assert len(inside) == 1, (x, y)
+    # Where every view sees the whole site, tiles cannot help: one fusion, whatever the budget.
+    wide = [ViewFootprint(str(k), 1000, np.array([0.0, 0.0]), np.array([100.0, 100.0])) for k in range(50)]
+    assert plan_fusion_tiles(wide, 1.0) is None
