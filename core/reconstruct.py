@@ -84,6 +84,8 @@ EXHAUSTIVE_UP_TO = 60  # images; beyond, pairs grow quadratically and GPS neighb
 FUSION_BYTES_PER_PIXEL = 32
 FUSION_MEMORY_SHARE = 0.6  # of the machine's memory, when --fusion-memory is not given
 MAX_FUSION_TILES = 64
+MIN_TILE_SHARE = 0.005  # of a view's depths: fewer in a tile (and not among its main sources), and the tile does
+# without the view
 DENSE_SIZE_KEPT = 0.05  # a dense size within this share of the one the workspace has is kept (see reconstruct)
 MIN_IMAGES = 3
 
@@ -810,10 +812,10 @@ def _fuse(dense: Path, options: ReconstructOptions, geo: GeoOrigin | None, meta:
     budget = (options.fusion_memory_gb * 2**30 if options.fusion_memory_gb is not None
               else FUSION_MEMORY_SHARE * physical_memory_bytes())  # fmt: skip
     footprints = _view_footprints(dense, extents=False)
-    tiles = None
+    plan = None
     if sum(f.pixels for f in footprints) * FUSION_BYTES_PER_PIXEL > budget:
-        footprints = _view_footprints(dense, extents=True)
-        tiles = plan_fusion_tiles(footprints, budget)
+        plan = plan_fusion_tiles(_view_footprints(dense, extents=True), budget)
+    tiles = plan.tiles if plan else None
     parts = []
     for tile in tqdm(tiles or [None], desc="fusion", unit="tile", disable=None if progress and tiles else True,
                      leave=False):  # fmt: skip
@@ -849,6 +851,8 @@ def _fuse(dense: Path, options: ReconstructOptions, geo: GeoOrigin | None, meta:
     write_ply(dense / "fused.ply", PointCloud(points, geo, meta))
     pixels = sum(f.pixels for f in footprints)
     return {"points": int(len(xyz)), "tiles": len(tiles) if tiles else 1,
+            "dropped_share": round(plan.dropped_share, 5) if plan else 0.0,
+            "largest_tile_gb": round((plan.largest_bytes if plan else pixels * FUSION_BYTES_PER_PIXEL) / 2**30, 2),
             "memory_estimate_gb": round(pixels * FUSION_BYTES_PER_PIXEL / 2**30, 2),
             "memory_budget_gb": round(budget / 2**30, 2)}  # fmt: skip
 
@@ -861,8 +865,7 @@ def physical_memory_bytes() -> int:
 class ViewFootprint:
     name: str
     pixels: int  # of its depth map
-    xy_min: np.ndarray  # plan extent of its depths (2,); NaN when it has none
-    xy_max: np.ndarray
+    xy: np.ndarray  # (k, 2) plan positions of a sample of its depths; empty without extents or depths
 
 
 @dataclass(frozen=True)
@@ -872,8 +875,15 @@ class FusionTile:
     images: list[str]
 
 
+@dataclass(frozen=True)
+class FusionPlan:
+    tiles: list[FusionTile]
+    dropped_share: float  # of all depths: those of views in a tile they barely see into, left out there
+    largest_bytes: float  # the estimate for the tile that loads the most
+
+
 def _view_footprints(dense: Path, extents: bool, stride: int = 8) -> list[ViewFootprint]:
-    """Each view's depth-map size and, with `extents`, its plan extent from every `stride`-th pixel."""
+    """Each view's depth-map size and, with `extents`, where every `stride`-th of its depths lies in plan."""
     import pycolmap
 
     from .mvs import colmap_array_header, depth_map_path, read_colmap_array
@@ -886,63 +896,75 @@ def _view_footprints(dense: Path, extents: bool, stride: int = 8) -> list[ViewFo
             continue
         if not extents:
             w, h, _, _ = colmap_array_header(path)
-            out.append(ViewFootprint(image.name, w * h, np.full(2, np.nan), np.full(2, np.nan)))
+            out.append(ViewFootprint(image.name, w * h, np.empty((0, 2))))
             continue
         depth = read_colmap_array(path)
         cam = rec.cameras[image.camera_id]
         sub = depth[::stride, ::stride]
         rows, cols = np.nonzero(sub > 0)
-        lo = hi = np.full(2, np.nan)
-        if len(rows):
-            d = sub[rows, cols].astype(np.float64)
-            # The map may be smaller than the camera (COLMAP's max_image_size): pixel centres in camera pixels.
-            sx, sy = cam.width / depth.shape[1], cam.height / depth.shape[0]
-            u, v = (cols * stride + 0.5) * sx, (rows * stride + 0.5) * sy
-            fx, fy, cx, cy = cam.params[:4]
-            local = np.column_stack([(u - cx) / fx * d, (v - cy) / fy * d, d])
-            pose = image.cam_from_world()
-            R, t = pose.rotation.matrix(), np.asarray(pose.translation)
-            world = (local - t) @ R  # R^T (x - t), row-wise
-            lo, hi = world[:, :2].min(axis=0), world[:, :2].max(axis=0)
-        out.append(ViewFootprint(image.name, int(depth.shape[0] * depth.shape[1]), lo, hi))
+        d = sub[rows, cols].astype(np.float64)
+        # The map may be smaller than the camera (COLMAP's max_image_size): pixel centres in camera pixels.
+        sx, sy = cam.width / depth.shape[1], cam.height / depth.shape[0]
+        u, v = (cols * stride + 0.5) * sx, (rows * stride + 0.5) * sy
+        fx, fy, cx, cy = cam.params[:4]
+        local = np.column_stack([(u - cx) / fx * d, (v - cy) / fy * d, d])
+        pose = image.cam_from_world()
+        world = (local - np.asarray(pose.translation)) @ pose.rotation.matrix()  # R^T (x - t), row-wise
+        out.append(ViewFootprint(image.name, int(depth.shape[0] * depth.shape[1]), world[:, :2]))
     return out
 
 
-def plan_fusion_tiles(footprints: list[ViewFootprint], budget_bytes: float) -> list[FusionTile] | None:
-    """None when one fusion of every view fits `budget_bytes`; else the coarsest grid of plan tiles whose
-    largest tile (the views that see into it) fits, or, when none of up to MAX_FUSION_TILES does, the one
-    with the smallest largest tile; None again when no tiling saves memory (every view sees the whole site)."""
-    seen = [f for f in footprints if np.isfinite(f.xy_min).all()]
-    if sum(f.pixels for f in footprints) * FUSION_BYTES_PER_PIXEL <= budget_bytes or not seen:
+def plan_fusion_tiles(footprints: list[ViewFootprint], budget_bytes: float,
+                      min_share: float = MIN_TILE_SHARE) -> FusionPlan | None:  # fmt: skip
+    """None when one fusion of every view fits `budget_bytes`. Else a grid of plan tiles, each with the views
+    that have at least `min_share` of their depths in it: the coarsest grid whose largest tile fits, or, when
+    none of up to MAX_FUSION_TILES does, the one with the smallest largest tile; None again when no grid
+    saves memory. A view's depths in a tile it is left out of are lost (`dropped_share`): far depths of
+    oblique views, which reach across the whole site, a few of them in every tile."""
+    total = sum(f.pixels for f in footprints) * FUSION_BYTES_PER_PIXEL
+    seen = [f for f in footprints if len(f.xy)]
+    if total <= budget_bytes or not seen:
         return None
-    v_lo = np.array([f.xy_min for f in seen])
-    v_hi = np.array([f.xy_max for f in seen])
+    xy = np.concatenate([f.xy for f in seen])
+    owner = np.repeat(np.arange(len(seen)), [len(f.xy) for f in seen])
+    n_samples = np.array([len(f.xy) for f in seen], np.float64)
     cost = np.array([f.pixels for f in seen], np.float64) * FUSION_BYTES_PER_PIXEL
-    lo, hi = v_lo.min(axis=0), v_hi.max(axis=0)
+    lo, hi = xy.min(axis=0), xy.max(axis=0)
     size = np.maximum(hi - lo, 1e-6)
-    best: tuple[float, list[FusionTile]] | None = None
+    best: tuple[float, FusionPlan] | None = None
     for n in range(2, MAX_FUSION_TILES + 1):
         nx = max(1, min(n, round(math.sqrt(n * size[0] / size[1]))))
         ny = math.ceil(n / nx)
-        xs, ys = np.linspace(lo[0], hi[0], nx + 1), np.linspace(lo[1], hi[1], ny + 1)
-        tiles, largest = [], 0.0
-        for i in range(nx):
-            for j in range(ny):
-                inside = ((v_lo[:, 0] <= xs[i + 1]) & (v_hi[:, 0] >= xs[i])
-                          & (v_lo[:, 1] <= ys[j + 1]) & (v_hi[:, 1] >= ys[j]))  # fmt: skip
-                if not inside.any():
-                    continue
-                largest = max(largest, float(cost[inside].sum()))
+        ix = np.clip(((xy[:, 0] - lo[0]) / size[0] * nx).astype(np.int64), 0, nx - 1)
+        iy = np.clip(((xy[:, 1] - lo[1]) / size[1] * ny).astype(np.int64), 0, ny - 1)
+        counts = np.bincount(owner * (nx * ny) + ix * ny + iy, minlength=len(seen) * nx * ny)
+        counts = counts.reshape(len(seen), nx * ny)
+        share = counts / n_samples[:, None]
+        # A view is in a tile that holds `min_share` of its depths, and in any tile whose own depths it is
+        # among the main sources of (the views that give a tile 99 % of its depths, largest first), so that
+        # the edge of the survey, where every view has few depths, is not left without any.
+        order = np.argsort(-counts, axis=0, kind="stable")
+        ranked = np.take_along_axis(counts, order, axis=0)
+        before = np.cumsum(ranked, axis=0) - ranked
+        main = np.zeros_like(counts, dtype=bool)
+        np.put_along_axis(main, order, (ranked > 0) & (before < 0.99 * ranked.sum(axis=0)), axis=0)
+        member = (share >= min_share) | main
+        largest = float((cost @ member).max())
+        dropped = float((share * ~member * cost[:, None]).sum() / cost.sum())
+        if best is None or largest < best[0]:
+            xs, ys = lo[0] + size[0] * np.arange(nx + 1) / nx, lo[1] + size[1] * np.arange(ny + 1) / ny
+            tiles = []
+            for cell in np.flatnonzero(member.any(axis=0)):
+                i, j = divmod(int(cell), ny)
                 # The outer tiles reach to infinity, so no point is lost beyond the sampled extents.
                 low = np.array([xs[i] if i else -np.inf, ys[j] if j else -np.inf, -np.inf])
                 high = np.array([xs[i + 1] if i < nx - 1 else np.inf, ys[j + 1] if j < ny - 1 else np.inf, np.inf])
-                tiles.append(FusionTile(low, high, [f.name for f, k in zip(seen, inside, strict=True) if k]))
-        if best is None or largest < best[0]:
-            best = (largest, tiles)
+                tiles.append(FusionTile(low, high, [seen[k].name for k in np.flatnonzero(member[:, cell])]))
+            best = (largest, FusionPlan(tiles, dropped, largest))
         if largest <= budget_bytes:
             break
     assert best is not None
-    return best[1] if best[0] < cost.sum() else None  # no tiling saves anything
+    return best[1] if best[0] < cost.sum() else None
 
 
 def _tile_workspace(dense: Path, images: list[str]) -> Path:
@@ -1166,6 +1188,11 @@ def reconstruct(images_dir: str | os.PathLike[str], workdir: str | os.PathLike[s
                               lambda: _fuse(dense, options, geo, meta, frame, fused_from, progress))  # fmt: skip
         report["dense"]["points"] = fused["points"]
         report["dense"]["fusion_tiles"] = fused.get("tiles", 1)
+        if fused.get("largest_tile_gb", 0) > fused.get("memory_budget_gb", math.inf):
+            warnings.append(f"fusion needs about {fused['largest_tile_gb']:g} GB even in {fused['tiles']} tile(s), "
+                            f"over the {fused['memory_budget_gb']:g} GB allowed: its views overlap too much to "
+                            "split further")  # fmt: skip
+            save()
         save()
         result.fused = dense / "fused.ply"
         return result

@@ -149,11 +149,12 @@ def test_rerun_skips_unchanged_stages(survey):
     result = reconstruct(images, work, FAST)
     assert all(s["skipped"] for s in result.report["stages"].values())
     assert fused.stat().st_mtime_ns == before
-    # A fusion setting changes only the fusion.
-    result = reconstruct(images, work, with_options(FAST, fusion_min_pixels=4))
+    # A fusion setting changes only the fusion. Under a memory budget no tiling can meet, it says so.
+    result = reconstruct(images, work, with_options(FAST, fusion_min_pixels=4, fusion_memory_gb=0.01))
     skipped = {k: v["skipped"] for k, v in result.report["stages"].items()}
     assert skipped == {"features": True, "matches": True, "mapping": True, "georef": True, "undistort": True,
                        "stereo": True, "fusion": False}  # fmt: skip
+    assert any(w.startswith("fusion needs about") and "over the 0.01 GB allowed" in w for w in result.warnings)
     n4 = result.report["dense"]["points"]
     result = reconstruct(images, work, FAST)
     n2 = result.report["dense"]["points"]

@@ -189,7 +189,8 @@ def test_fusion_in_tiles_gives_the_same_cloud(site, tmp_path, monkeypatch):
     quarters = [rc.FusionTile(np.array([lx, ly, -inf]), np.array([hx, hy, inf]), names)
                 for lx, hx in ((-inf, centre[0]), (centre[0], inf)) for ly, hy in ((-inf, centre[1]), (centre[1], inf))]
     planned = []
-    monkeypatch.setattr(rc, "plan_fusion_tiles", lambda footprints, budget: planned.append(budget) or quarters)
+    plan = rc.FusionPlan(quarters, 0.0, 0.0)
+    monkeypatch.setattr(rc, "plan_fusion_tiles", lambda footprints, budget: planned.append(budget) or plan)
     result = rc._fuse(dense, with_options(ReconstructOptions(), fusion_memory_gb=0.3), whole.geo, {},
                       Similarity.identity(), "tiled")  # fmt: skip
     # The planner is asked only when one fusion would not fit: 30 maps of 799 x 599 are 0.43 GB.

@@ -538,26 +538,42 @@ def test_a_new_georeference_keeps_the_dense_size_it_barely_moves(size, earlier, 
     assert kept_dense_size(size, ReconstructOptions(dense_size=dense_size), earlier, mapping) == expected
 
 
-def test_fusion_tiles_fit_the_memory_budget_and_lose_no_view():
+def test_fusion_tiles_fit_the_memory_budget_and_drop_only_what_they_say():
     from debris_twin.reconstruct import FUSION_BYTES_PER_PIXEL, ViewFootprint, plan_fusion_tiles
 
-    # A 10 x 10 grid of views over 100 x 100 m, each seeing 20 x 20 m around its centre.
-    views = [ViewFootprint(f"{i}_{j}", 1000, np.array([10.0 * i - 5, 10.0 * j - 5]),
-                           np.array([10.0 * i + 15, 10.0 * j + 15])) for i in range(10) for j in range(10)]  # fmt: skip
-    total = 100 * 1000 * FUSION_BYTES_PER_PIXEL
+    rng = np.random.default_rng(2)
+    # A 10 x 10 grid of nadir views over 100 x 100 m, each with 2,000 depths spread over 20 x 20 m around its
+    # centre, and one oblique view whose depths are mostly near it but reach across the whole site.
+    views = [ViewFootprint(f"{i}_{j}", 1000, rng.uniform([10.0 * i - 5, 10.0 * j - 5], [10.0 * i + 15, 10.0 * j + 15],
+                                                         (2000, 2))) for i in range(10) for j in range(10)]  # fmt: skip
+    oblique = np.vstack([rng.uniform([0, 0], [20, 20], (1990, 2)), rng.uniform([0, 0], [100, 100], (10, 2))])
+    views.append(ViewFootprint("oblique", 1000, oblique))
+    total = len(views) * 1000 * FUSION_BYTES_PER_PIXEL
     assert plan_fusion_tiles(views, total) is None
-    tiles = plan_fusion_tiles(views, 0.3 * total)
-    assert tiles is not None and len(tiles) >= 4
-    for tile in tiles:
+    plan = plan_fusion_tiles(views, 0.3 * total)
+    assert plan is not None and len(plan.tiles) >= 4
+    for tile in plan.tiles:
         assert len(tile.images) * 1000 * FUSION_BYTES_PER_PIXEL <= 0.3 * total
-        # Every view that sees into the tile is in it, and no other.
-        sees = {v.name for v in views if v.xy_min[0] <= tile.high[0] and v.xy_max[0] >= tile.low[0]
-                and v.xy_min[1] <= tile.high[1] and v.xy_max[1] >= tile.low[1]}  # fmt: skip
-        assert set(tile.images) == sees
+        for v in views:
+            inside = np.mean((v.xy[:, 0] >= tile.low[0]) & (v.xy[:, 0] <= tile.high[0])
+                             & (v.xy[:, 1] >= tile.low[1]) & (v.xy[:, 1] <= tile.high[1]))  # fmt: skip
+            # A view is in every tile that holds 0.5 % of its depths, and in none that holds none.
+            if inside >= 0.006:
+                assert v.name in tile.images
+            if inside == 0:
+                assert v.name not in tile.images
+    # What is left out is the oblique view's far depths: at most its 10 of 201,000, and more than none.
+    assert 0 < plan.dropped_share <= 10 / 2000 / len(views) + 1e-12
     # The boxes tile the plane: any point is in exactly one (edges aside), the far outside included.
     for x, y in [(-1e6, 3.0), (33.3, 66.6), (1e6, 1e6), (50.01, -7.0)]:
-        inside = [t for t in tiles if t.low[0] <= x <= t.high[0] and t.low[1] <= y <= t.high[1]]
-        assert len(inside) == 1, (x, y)
+        assert sum(t.low[0] <= x <= t.high[0] and t.low[1] <= y <= t.high[1] for t in plan.tiles) == 1, (x, y)
+    # A strip that every view sees with only 0.25 % of its depths still gets views: its main sources.
+    strip = [ViewFootprint(v.name, v.pixels, np.vstack([v.xy[:1995], rng.uniform([0, 200], [100, 210], (5, 2))]))
+             for v in views]  # fmt: skip
+    plan = plan_fusion_tiles(strip, 0.3 * total)
+    assert plan is not None
+    at_strip = [t for t in plan.tiles if t.low[1] <= 205 <= t.high[1] and t.low[0] <= 50 <= t.high[0]]
+    assert len(at_strip) == 1 and len(at_strip[0].images) >= 10
     # Where every view sees the whole site, tiles cannot help: one fusion, whatever the budget.
-    wide = [ViewFootprint(str(k), 1000, np.array([0.0, 0.0]), np.array([100.0, 100.0])) for k in range(50)]
+    wide = [ViewFootprint(str(k), 1000, rng.uniform(0, 100, (2000, 2))) for k in range(50)]
     assert plan_fusion_tiles(wide, 1.0) is None
