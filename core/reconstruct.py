@@ -1188,6 +1188,7 @@ def reconstruct(images_dir: str | os.PathLike[str], workdir: str | os.PathLike[s
                               lambda: _fuse(dense, options, geo, meta, frame, fused_from, progress))  # fmt: skip
         report["dense"]["points"] = fused["points"]
         report["dense"]["fusion_tiles"] = fused.get("tiles", 1)
+        report["dense"]["fusion_dropped_share"] = fused.get("dropped_share", 0.0)
         if fused.get("largest_tile_gb", 0) > fused.get("memory_budget_gb", math.inf):
             warnings.append(f"fusion needs about {fused['largest_tile_gb']:g} GB even in {fused['tiles']} tile(s), "
                             f"over the {fused['memory_budget_gb']:g} GB allowed: its views overlap too much to "

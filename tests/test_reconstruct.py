@@ -155,6 +155,7 @@ def test_rerun_skips_unchanged_stages(survey):
     assert skipped == {"features": True, "matches": True, "mapping": True, "georef": True, "undistort": True,
                        "stereo": True, "fusion": False}  # fmt: skip
     assert any(w.startswith("fusion needs about") and "over the 0.01 GB allowed" in w for w in result.warnings)
+    assert result.report["dense"]["fusion_tiles"] >= 1 and 0 <= result.report["dense"]["fusion_dropped_share"] < 0.01
     n4 = result.report["dense"]["points"]
     result = reconstruct(images, work, FAST)
     n2 = result.report["dense"]["points"]
