@@ -811,9 +811,9 @@ def _fuse(dense: Path, options: ReconstructOptions, geo: GeoOrigin | None, meta:
         return {"points": int(len(xyz)), "moved_from_earlier_georef": True}
     budget = (options.fusion_memory_gb * 2**30 if options.fusion_memory_gb is not None
               else FUSION_MEMORY_SHARE * physical_memory_bytes())  # fmt: skip
-    footprints = _view_footprints(dense, extents=False)
+    estimate = sum(f.pixels for f in _view_footprints(dense, extents=False)) * FUSION_BYTES_PER_PIXEL
     plan = None
-    if sum(f.pixels for f in footprints) * FUSION_BYTES_PER_PIXEL > budget:
+    if estimate > budget:
         plan = plan_fusion_tiles(_view_footprints(dense, extents=True), budget)
     tiles = plan.tiles if plan else None
     parts = []
@@ -849,11 +849,10 @@ def _fuse(dense: Path, options: ReconstructOptions, geo: GeoOrigin | None, meta:
     points = make_points(xyz, red=np.asarray(v["red"], np.uint8), green=np.asarray(v["green"], np.uint8),
                          blue=np.asarray(v["blue"], np.uint8))  # fmt: skip
     write_ply(dense / "fused.ply", PointCloud(points, geo, meta))
-    pixels = sum(f.pixels for f in footprints)
     return {"points": int(len(xyz)), "tiles": len(tiles) if tiles else 1,
             "dropped_share": round(plan.dropped_share, 5) if plan else 0.0,
-            "largest_tile_gb": round((plan.largest_bytes if plan else pixels * FUSION_BYTES_PER_PIXEL) / 2**30, 2),
-            "memory_estimate_gb": round(pixels * FUSION_BYTES_PER_PIXEL / 2**30, 2),
+            "largest_tile_gb": round((plan.largest_bytes if plan else estimate) / 2**30, 2),
+            "memory_estimate_gb": round(estimate / 2**30, 2),
             "memory_budget_gb": round(budget / 2**30, 2)}  # fmt: skip
 
 
@@ -886,7 +885,7 @@ def _view_footprints(dense: Path, extents: bool, stride: int = 8) -> list[ViewFo
     """Each view's depth-map size and, with `extents`, where every `stride`-th of its depths lies in plan."""
     import pycolmap
 
-    from .mvs import colmap_array_header, depth_map_path, read_colmap_array
+    from .mvs import _pixel_rays, colmap_array_header, depth_map_path, read_colmap_array
 
     rec = pycolmap.Reconstruction(str(dense / "sparse"))
     out = []
@@ -903,11 +902,10 @@ def _view_footprints(dense: Path, extents: bool, stride: int = 8) -> list[ViewFo
         sub = depth[::stride, ::stride]
         rows, cols = np.nonzero(sub > 0)
         d = sub[rows, cols].astype(np.float64)
-        # The map may be smaller than the camera (COLMAP's max_image_size): pixel centres in camera pixels.
-        sx, sy = cam.width / depth.shape[1], cam.height / depth.shape[0]
-        u, v = (cols * stride + 0.5) * sx, (rows * stride + 0.5) * sy
-        fx, fy, cx, cy = cam.params[:4]
-        local = np.column_stack([(u - cx) / fx * d, (v - cy) / fy * d, d])
+        # The map may be smaller than the camera (COLMAP's max_image_size): its own K.
+        K = np.diag([depth.shape[1] / cam.width, depth.shape[0] / cam.height, 1.0]) @ cam.calibration_matrix()
+        xr, yr = _pixel_rays(K, *depth.shape)
+        local = np.column_stack([xr[0, ::stride][cols] * d, yr[::stride, 0][rows] * d, d])
         pose = image.cam_from_world()
         world = (local - np.asarray(pose.translation)) @ pose.rotation.matrix()  # R^T (x - t), row-wise
         out.append(ViewFootprint(image.name, int(depth.shape[0] * depth.shape[1]), world[:, :2]))
@@ -917,7 +915,8 @@ def _view_footprints(dense: Path, extents: bool, stride: int = 8) -> list[ViewFo
 def plan_fusion_tiles(footprints: list[ViewFootprint], budget_bytes: float,
                       min_share: float = MIN_TILE_SHARE) -> FusionPlan | None:  # fmt: skip
     """None when one fusion of every view fits `budget_bytes`. Else a grid of plan tiles, each with the views
-    that have at least `min_share` of their depths in it: the coarsest grid whose largest tile fits, or, when
+    that have at least `min_share` of their depths in it or are among its main sources (see below): the
+    coarsest grid whose largest tile fits, or, when
     none of up to MAX_FUSION_TILES does, the one with the smallest largest tile; None again when no grid
     saves memory. A view's depths in a tile it is left out of are lost (`dropped_share`): far depths of
     oblique views, which reach across the whole site, a few of them in every tile."""
@@ -1193,7 +1192,6 @@ def reconstruct(images_dir: str | os.PathLike[str], workdir: str | os.PathLike[s
             warnings.append(f"fusion needs about {fused['largest_tile_gb']:g} GB even in {fused['tiles']} tile(s), "
                             f"over the {fused['memory_budget_gb']:g} GB allowed: its views overlap too much to "
                             "split further")  # fmt: skip
-            save()
         save()
         result.fused = dense / "fused.ply"
         return result
