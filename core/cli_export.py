@@ -10,6 +10,7 @@ from .errors import InputError
 from .export import write_geojson, write_las
 from .plyio import read_ply
 from .report import write_report
+from .runwatch import renders_missing
 from .tables import load_classes
 
 
@@ -50,10 +51,14 @@ def run_export(args: argparse.Namespace) -> int:
                       str(source))  # fmt: skip
     print(f"wrote {las_path} ({summary['points']:,} points, EPSG:{summary['epsg']}) and "
           f"{args.geojson or args.outdir / 'objects.geojson'} ({n} objects)")  # fmt: skip
+    if missing := renders_missing(args.outdir):
+        print(f"note: no renders in {args.outdir / 'renders'}: {missing} (the exports do not need them)")
     return 0
 
 
 def run_report(args: argparse.Namespace) -> int:
     path = write_report(args.outdir, args.output, load_classes(args.classes))
     print(f"wrote {path}")
+    if missing := renders_missing(args.outdir):
+        print(f"note: the report has no renders: {missing}")
     return 0

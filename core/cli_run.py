@@ -29,6 +29,7 @@ from . import __version__
 from .atomic import atomic_write
 from .errors import DebrisTwinError, InputError
 from .georef import ground_sample
+from .runwatch import GB, LineProgress, MemoryWatch, describe_exit, line_progress_needed
 from .segment import DEFAULT_MODEL, list_images
 
 REPO = Path(__file__).resolve().parents[1]
@@ -188,6 +189,10 @@ def _peak_mib() -> float:
     return max(own, children) / 1024
 
 
+def _duration(seconds: float) -> str:
+    return f"{seconds:.1f} s" if seconds < 120 else f"{int(seconds // 60)} min {int(seconds % 60):02d} s"
+
+
 def _segment_size(text: str) -> int | str:
     if text in ("auto", "model"):
         return text
@@ -251,9 +256,16 @@ def run(args: argparse.Namespace) -> int:
     images = list_images(args.images)  # a folder without photos is refused before the work folder is made
     args.workdir.mkdir(parents=True, exist_ok=True)
     lock = _lock_workdir(args.workdir)
+    stderr = sys.stderr
+    if line_progress_needed(stderr):
+        # To a log file or pipe: the stages' progress bars as a line every few percent (runwatch).
+        sys.stderr = LineProgress(stderr)
     try:
         return _run(args, images)
     finally:
+        if isinstance(sys.stderr, LineProgress):
+            sys.stderr.finish()
+        sys.stderr = stderr
         lock.close()
 
 
@@ -322,6 +334,7 @@ def _run(args: argparse.Namespace, images: list[Path]) -> int:
         ("report", ["report", str(work)], [work / "debris.csv", work / "renders"]),
     ]
     timings = state.get("timings", {})
+    memory: dict = state.get("stage_memory", {})  # per stage: its processes' peak and the machine's, in GB
     digests: dict = state.get("input_digests", {})
     places = {"<workdir>": work, "<images>": args.images, "<model>": model, "<labels>": masks,
               "<python>": Path(sys.executable), "<repo>": REPO}  # fmt: skip
@@ -329,7 +342,7 @@ def _run(args: argparse.Namespace, images: list[Path]) -> int:
     code_digest = _code_digest()
 
     def save_state() -> None:  # after every stage, so that an interrupted run resumes after the last one
-        state.update(stages=done, timings=timings, input_digests=digests)
+        state.update(stages=done, timings=timings, stage_memory=memory, input_digests=digests)
         with atomic_write(state_path, "w") as handle:
             json.dump(state, handle, indent=2)
 
@@ -337,6 +350,8 @@ def _run(args: argparse.Namespace, images: list[Path]) -> int:
     state["labels"] = "truth" if args.truth_labels else f"network {model.name}"
     for number, (name, command, inputs) in enumerate(stages, start=1):
         if command is None:
+            if name == "render":
+                state.pop("renders_missing", None)  # not asked for: nothing to explain
             continue
         outputs = OUTPUTS[name](work, masks)
         if name == "reconstruct" and imported is not None:
@@ -372,15 +387,33 @@ def _run(args: argparse.Namespace, images: list[Path]) -> int:
             done.pop(later, None)
         print(f"[{number}/{len(stages)}] {name}", flush=True)
         began = time.perf_counter()
-        if command[0] == sys.executable:
-            code = subprocess.run(command, check=False).returncode
-        else:
-            code = stage_main(command)
-        if code == 130:
+        with MemoryWatch() as watch:
+            if command[0] == sys.executable:
+                code = subprocess.run(command, check=False).returncode
+            else:
+                code = stage_main(command)
+        if isinstance(sys.stderr, LineProgress):
+            sys.stderr.reset()
+        if code == 130 or code == -2:
             raise KeyboardInterrupt  # the stage was interrupted: stop the run the same way
+        memory[name] = watch.record()
+        if code != 0 and name == "render":
+            # The renders are a view of the results, not a result: export and report go on without
+            # them and say why; a rerun tries the render again.
+            state["renders_missing"] = f"the render stage failed: {describe_exit(code, watch)}"
+            print(f"debris-twin run: warning: {state['renders_missing']}; going on to export and report without "
+                  "renders", file=sys.stderr, flush=True)  # fmt: skip
+            timings[name] = round(time.perf_counter() - began, 2)
+            save_state()
+            continue
         if code != 0:
-            raise DebrisTwinError(f"stage {name} failed (exit {code}); fix it and rerun: finished stages are kept")
+            raise DebrisTwinError(f"stage {name} failed: {describe_exit(code, watch)}; fix it and rerun: finished "
+                                  "stages are kept")  # fmt: skip
+        if name == "render":
+            state.pop("renders_missing", None)
         timings[name] = round(time.perf_counter() - began, 2)
+        peak = f", {watch.stage_peak / GB:.1f} GB at most" if watch.stage_peak else ""
+        print(f"[{number}/{len(stages)}] {name}: done in {_duration(timings[name])}{peak}", flush=True)
         # The key as checked before the stage ran: a stage does not write its own inputs.
         done[name] = {"key": signature, "outputs": _signature(_stamp([p for p in outputs if p.exists()], digests))}
         save_state()
@@ -403,4 +436,7 @@ def _run(args: argparse.Namespace, images: list[Path]) -> int:
         json.dump(state, handle, indent=2)
     print(f"done in {state['total_s']} s: {work / 'report.html'}, {work / 'debris.csv'}, {work / 'site.laz'}, "
           f"{work / 'objects.geojson'}")  # fmt: skip
+    if state.get("renders_missing"):
+        print(f"debris-twin run: warning: no renders: {state['renders_missing']} (the report says so)",
+              file=sys.stderr)  # fmt: skip
     return 0

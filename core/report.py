@@ -25,6 +25,7 @@ from .georef import LocalFrame, ground_sample
 from .measure import may_extend_beyond_cloud
 from .plyio import GeoOrigin, read_ply
 from .risk import urgency
+from .runwatch import renders_missing
 from .tables import ClassTable, load_categories, load_classes
 
 STYLE = """
@@ -254,6 +255,11 @@ def write_report(workdir: str | os.PathLike[str], out: str | os.PathLike[str] | 
         )
     overview = next((p for p in (workdir / "renders" / "oblique_class.png", workdir / "renders" / "top_class.png")
                      if p.is_file()), None)  # fmt: skip
+    if missing := renders_missing(workdir):
+        # Renders left from an earlier run show an earlier cloud: none rather than the wrong one.
+        overview = None
+        parts.append(f"<div class='box'><b>The site renders are missing:</b> {html.escape(missing)}. The list, "
+                     "the heatmaps and the exports are complete without them.</div>")  # fmt: skip
     if overview is not None:
         parts.append(f"<figure><img src='{_embed_png(overview)}' alt='site overview'>"
                      "<figcaption>The site, debris coloured by class.</figcaption></figure>")  # fmt: skip
