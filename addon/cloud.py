@@ -51,10 +51,16 @@ def import_cloud(
     radius: float = 0.0,
     classes_path: str | None = None,
     categories_path: str | None = None,
+    max_points: int | None = None,
 ) -> tuple[bpy.types.Object, list[str]]:
-    """Read a measured/risk PLY into a new object; returns it and the warnings. Raises InputError."""
+    """Read a measured/risk PLY into a new object; returns it and the warnings. Raises InputError.
+
+    `max_points`: draw at most this many, one per cube of a grid (cloudprep.thin; the object's
+    dt_points_in_file and dt_thinned_to_m say so). None, as for the interactive import: every point."""
     path = Path(path)
     cloud = plyio.read_ply(path)
+    in_file = len(cloud)
+    cloud, thinned_to = cloudprep.thin(cloud, max_points or 0)
     classes = tables.load_classes(classes_path)
     categories = tables.load_categories(categories_path)
     speeds = _category_speeds(categories, categories_path or "<built-in saffir_simpson.toml>")
@@ -77,6 +83,9 @@ def import_cloud(
     obj["dt_source"] = str(path.resolve())
     obj["dt_file"] = path.name
     obj["dt_points"] = n
+    obj["dt_points_in_file"] = in_file
+    if thinned_to is not None:
+        obj["dt_thinned_to_m"] = thinned_to
     obj["dt_bbox_min"] = list(prep.bbox_min)
     obj["dt_bbox_max"] = list(prep.bbox_max)
     obj["dt_spacing"] = prep.spacing

@@ -79,6 +79,42 @@ def _attribute(source: str, values: np.ndarray) -> Attribute | None:
     return None  # list or other properties: not per-point scalars
 
 
+# A still needs about one visible point per pixel for its discs to close up; two allow for the part of the
+# frame where the oblique view magnifies the near ground, and for the points hidden behind others.
+# More only draws discs over discs, and Blender's memory grows with every one (a 39.5 M point cloud
+# was killed for memory at 960 x 600).
+RENDER_POINTS_PER_PIXEL = 2.0
+
+
+def render_point_budget(resolution: tuple[int, int], per_pixel: float = RENDER_POINTS_PER_PIXEL) -> int:
+    """The most points worth drawing in a still of `resolution` (width, height)."""
+    return max(1, int(per_pixel * resolution[0] * resolution[1]))
+
+
+def thin(cloud: PointCloud, max_points: int) -> tuple[PointCloud, float | None]:
+    """At most `max_points` of the cloud, one per cube of a grid (returns the cloud and the cube's side,
+    None when the cloud is kept whole). Cubes rather than every k-th point: the dense parts are thinned
+    and the sparse ones kept, so what is drawn is even and a small object keeps the points it has."""
+    n = len(cloud)
+    if max_points <= 0 or n <= max_points:
+        return cloud, None
+    xyz = cloud.xyz
+    xyz -= xyz.min(axis=0)
+    # A drone cloud is a surface seen from above: its occupied cubes number about area / side^2.
+    side = estimate_spacing(xyz) * math.sqrt(n / max_points)
+    for _ in range(12):
+        ijk = np.floor(xyz / side).astype(np.int64)
+        dims = ijk.max(axis=0) + 1
+        _, keep = np.unique((ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2], return_index=True)
+        if len(keep) <= max_points:
+            break
+        side *= math.sqrt(len(keep) / max_points) * 1.01  # walls and piles hold more cubes than the plan
+    else:  # not reached on any cloud seen; the budget still holds
+        keep = np.random.default_rng(0).choice(keep, max_points, replace=False)
+    keep.sort()  # in file order
+    return PointCloud(cloud.points[keep], cloud.geo, dict(cloud.meta)), float(side)
+
+
 def estimate_spacing(xyz: np.ndarray) -> float:
     """Typical distance between neighbouring points, from the area the cloud covers seen from above.
 

@@ -6,8 +6,10 @@
 Without --animation it renders stills: the kinetic-energy heatmap of --category N (or of every
 category, plus the class view, when neither --category nor --class is given), top-down and oblique.
 Files: OUTDIR/<view>_<colouring>[_catN][_<class>].png, <animation>_<view>/*.png + .mp4, and
-renders.json with the options and the time of every render. Bad input gives one line on stderr
-naming the file and a non-zero exit code.
+renders.json with the options, the time of every render and how many points were drawn. A cloud
+of more than two points per pixel of --resolution is drawn thinned to that, one point per cube
+of a grid (--max-points; the add-on's own import keeps every point). Bad input gives one line on
+stderr naming the file and a non-zero exit code.
 """
 
 from __future__ import annotations
@@ -47,6 +49,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", choices=("cpu", "gpu"), default="cpu", help="Cycles device (default cpu)")
     p.add_argument("--resolution", type=_resolution, default=(1280, 720), metavar="WxH")
     p.add_argument("--samples", type=int, default=16, help="samples per pixel (default 16)")
+    p.add_argument("--max-points", type=int, default=None, metavar="N",
+                   help="draw at most N points, one per cube of a grid (default: 2 per pixel of --resolution, "
+                   "enough for the discs to close up; 0: every point)")  # fmt: skip
     p.add_argument("--fps", type=int, default=24)
     p.add_argument("--hold", type=float, default=1.5, help="seconds per category or class in the video")
     p.add_argument("--frames", type=int, default=72, help="frames of the orbit (default 72)")
@@ -71,12 +76,18 @@ def run(args: argparse.Namespace) -> int:
     sc = bpy.context.scene
     if args.device == "gpu":
         gpu.use_gpu("--device gpu")
+    cloudprep = importlib.import_module(f"{PACKAGE}.addon.cloudprep")
+    budget = cloudprep.render_point_budget(args.resolution) if args.max_points is None else args.max_points
     obj, warnings = cloudmod.import_cloud(
         args.ply, shape=args.shape.upper(), radius=args.radius,
-        classes_path=args.classes_path, categories_path=args.categories_path,
+        classes_path=args.classes_path, categories_path=args.categories_path, max_points=budget,
     )  # fmt: skip
     for warning in warnings:
         print(f"{PROG}: warning: {args.ply}: {warning}", file=sys.stderr)
+    if "dt_thinned_to_m" in obj:
+        print(f"{PROG}: drawing {obj['dt_points']:,} of the {obj['dt_points_in_file']:,} points, one per "
+              f"{100 * obj['dt_thinned_to_m']:.1f} cm cube (--max-points {budget:,}: enough for "
+              f"{args.resolution[0]}x{args.resolution[1]})")  # fmt: skip
     animation = args.animation.upper() if args.animation else None
     view = args.view or ("oblique" if animation else "both")
     job = pipeline.RenderJob(
@@ -96,10 +107,23 @@ def run(args: argparse.Namespace) -> int:
         device=args.device.upper(),
     )
     manifest = pipeline.run(sc, obj, job)
+    _record_points(manifest, obj)
     if args.save_blend:
         bpy.ops.wm.save_as_mainfile(filepath=str((args.outdir / "scene.blend").resolve()), check_existing=False)
     print(f"{PROG}: wrote {len(job.outputs)} files, listed in {manifest}")
     return 0
+
+
+def _record_points(manifest: Path, obj: object) -> None:
+    """renders.json says how many of the file's points were drawn."""
+    import json
+
+    atomic_write = importlib.import_module(f"{PACKAGE}.core.atomic").atomic_write
+    record = json.loads(manifest.read_text())
+    record["points"] = {"drawn": int(obj["dt_points"]), "in_file": int(obj["dt_points_in_file"]),
+                        "thinned_to_m": obj.get("dt_thinned_to_m")}  # fmt: skip
+    with atomic_write(manifest, "w") as handle:
+        json.dump(record, handle, indent=2)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
