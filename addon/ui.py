@@ -144,6 +144,9 @@ class DEBRIS_TWIN_OT_import_cloud(bpy.types.Operator, ImportHelper):
                           description="Radius of every drawn point; 0 sizes each by its local spacing")  # fmt: skip
     classes_path: StringProperty(name="Class table", subtype="FILE_PATH", description="TOML; empty: built-in")
     categories_path: StringProperty(name="Categories", subtype="FILE_PATH", description="TOML; empty: built-in")
+    max_points: IntProperty(name="Most points", default=0, min=0,
+                            description="Draw at most this many, one per cube of a grid, for a cloud too large "
+                            "for this machine; 0: every point")  # fmt: skip
     setup_view: bpy.props.BoolProperty(
         name="Camera, legend and look",
         default=True,
@@ -160,6 +163,7 @@ class DEBRIS_TWIN_OT_import_cloud(bpy.types.Operator, ImportHelper):
                 radius=self.radius,
                 classes_path=self.classes_path or None,
                 categories_path=self.categories_path or None,
+                max_points=self.max_points or None,
             )
         except DebrisTwinError as exc:
             return _report_error(self, exc)

@@ -82,6 +82,14 @@ def test_the_interactive_import_keeps_every_point_unless_asked(tmp_path):
     assert thinned["dt_points_in_file"] == len(cloud)
     # The discs grow with the spacing, so that the thinned cloud still closes up.
     assert thinned["dt_spacing"] > 2 * whole["dt_spacing"]
+    # Asked for in the import dialog.
+    extension = load_extension()
+    extension.register()
+    try:
+        assert bpy.ops.debris_twin.import_cloud(filepath=str(path), max_points=3_000, setup_view=False) == {"FINISHED"}
+        assert 0 < bpy.context.view_layer.objects.active["dt_points"] <= 3_000
+    finally:
+        extension.unregister()
 
 
 def test_the_render_script_draws_a_thinned_cloud_and_says_so(tmp_path):
