@@ -57,6 +57,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import density
 from .atomic import atomic_write
 from .errors import DebrisTwinError, InputError
 from .georef import (
@@ -721,15 +722,8 @@ def _ground_sample_distance(rec) -> dict:  # noqa: ANN001
 
 
 def choose_dense_size(options: ReconstructOptions, gsd: dict, unscaled: bool) -> int:
-    """Longest side of the dense images: the GSD aims at half the target grid, never above the originals."""
-    full = int(gsd.get("image_size") or options.max_image_size)
-    if options.dense_size is not None:
-        return min(options.dense_size, full)
-    if unscaled or not gsd.get("per_pixel"):
-        return min(full, 1600)
-    # A coarser GSD than the aim cannot be helped (full size); a finer one is reduced to the aim.
-    scale = min(1.0, float(gsd["per_pixel"]) / (options.target_grid / 2.0))
-    return int(max(min(full, 400), round(full * scale)))
+    """Longest side of the dense images: sized for the measuring grid, never above the originals (core/density.py)."""
+    return density.dense_size(options.dense_size, gsd, unscaled, options.target_grid, options.max_image_size)[0]
 
 
 def kept_dense_size(size: int, options: ReconstructOptions, earlier: dict, mapping_key: str) -> int:
@@ -1159,8 +1153,9 @@ def reconstruct(images_dir: str | os.PathLike[str], workdir: str | os.PathLike[s
             )
         dense = workdir / "dense"
         frame = Similarity.from_dict(georef["similarity"])
-        size = kept_dense_size(choose_dense_size(options, georef.get("gsd", {}), unscaled), options,
-                               stages.last_result("undistort"), k_map)  # fmt: skip
+        chosen, size_record = density.dense_size(options.dense_size, georef.get("gsd", {}), unscaled,
+                                                 options.target_grid, options.max_image_size)  # fmt: skip
+        size = kept_dense_size(chosen, options, stages.last_result("undistort"), k_map)
         # Undistortion and stereo depend on the SfM model, not on its georeference: the workspace moves
         # into a new one (FRAME_FILE), and a model it cannot move (no record of its frame) is made again.
         und_key = {"up": k_map, "size": size, "frames": 1}  # (workspaces from before frames were recorded: redone)
@@ -1168,7 +1163,7 @@ def reconstruct(images_dir: str | os.PathLike[str], workdir: str | os.PathLike[s
             shutil.rmtree(dense / "sparse", ignore_errors=True)
         k_und, und = stages.run("undistort", und_key, [dense / "sparse", dense / "images"],
                                 lambda: _undistort(sparse, image_dir, dense, size, frame, k_map))  # fmt: skip
-        report["dense"] = {"size": und["camera"], "mode": dense_mode}
+        report["dense"] = {"size": und["camera"], "mode": dense_mode, "size_chosen": density.kept(size_record, size)}
         stereo_key = {"up": k_und, "mode": dense_mode, "mvs": options.mvs.to_dict() if dense_mode == "cpu" else None}
         _reframe_stereo(dense / "stereo", _hash(stereo_key), frame)
         k_st, stereo = stages.run("stereo", stereo_key, [dense / "stereo" / "depth_maps"],
