@@ -59,6 +59,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--fusion-memory", type=float, default=None, metavar="GB",
                    help="passed to reconstruct: memory fusion may take before it works in tiles of the site "
                    "(default: 60 %% of this machine's)")  # fmt: skip
+    p.add_argument("--memory", type=_gigabytes, default=None, metavar="GB",
+                   help="the memory the run may plan for, when the machine's is more than it may take (shared "
+                   "with other work): fusion's share of it is --fusion-memory's default")  # fmt: skip
     p.add_argument("--mapper", choices=("incremental", "global"), default=None, help="passed to reconstruct")
     p.add_argument("--workers", type=int, default=None, metavar="N",
                    help="passed to reconstruct: processes for the CPU stereo (default: one per core)")  # fmt: skip
@@ -193,6 +196,23 @@ def _duration(seconds: float) -> str:
     return f"{seconds:.1f} s" if seconds < 120 else f"{int(seconds // 60)} min {int(seconds % 60):02d} s"
 
 
+def _gigabytes(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not 0 < value < 1e6:  # also refuses nan
+        raise argparse.ArgumentTypeError(f"{text!r} is not a positive number of GB")
+    return value
+
+
+def _fusion_memory(args: argparse.Namespace) -> float:
+    """reconstruct's --fusion-memory from --memory: the share it takes of the machine's, of that."""
+    from .reconstruct import FUSION_MEMORY_SHARE
+
+    return round(FUSION_MEMORY_SHARE * args.memory, 2)
+
+
 def _segment_size(text: str) -> int | str:
     if text in ("auto", "model"):
         return text
@@ -303,6 +323,8 @@ def _run(args: argparse.Namespace, images: list[Path]) -> int:
     for flag, value in reconstruct_options:
         if value is not None:
             reconstruct += [flag, str(value)]
+    if args.fusion_memory is None and args.memory is not None:
+        reconstruct += ["--fusion-memory", str(_fusion_memory(args))]
     imported = _imported(work)
     if imported is not None:
         # The user's own reconstruction (OpenDroneMap, Metashape, COLMAP) is the input here: running
