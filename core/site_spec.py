@@ -115,7 +115,9 @@ class Flight:
     sidelap: float = 0.7
     heading_deg: float = 0.0
     images: int = 0  # 0: as many as overlap and sidelap give
-    gps_noise_m: float = 0.0
+    gps_noise_m: float = 0.0  # GPS error's standard deviation east and north
+    gps_vertical_noise_m: float | None = None  # up; None: 1.5 x gps_noise_m (a GPS's height is worse)
+    gps_altitude_drift_m: float = 0.0  # added to the GPS altitude linearly over the flight, first photo 0
     attitude_jitter_deg: float = 1.0
     position_jitter_m: float = 0.2
     margin_m: float = 0.0
@@ -179,6 +181,11 @@ class SiteSpec:
         """A hash of everything that shapes the output, so a resumed run can tell its spec changed."""
         data = asdict(self)
         data.pop("source")
+        # The GPS noise model's newer keys count only when set, so that sites made before them keep their digest.
+        if data["flight"]["gps_vertical_noise_m"] is None:
+            del data["flight"]["gps_vertical_noise_m"]
+        if data["flight"]["gps_altitude_drift_m"] == 0.0:
+            del data["flight"]["gps_altitude_drift_m"]
         return hashlib.sha256(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
@@ -395,6 +402,9 @@ def parse_spec(data: dict, source: str = "<spec>") -> SiteSpec:
         heading_deg=f.number("heading_deg", 0.0, -360.0, 360.0),
         images=f.integer("images", 0, 0, 5000),
         gps_noise_m=f.number("gps_noise_m", 0.0, 0.0, 50.0),
+        gps_vertical_noise_m=f.number("gps_vertical_noise_m", 0.0, 0.0, 100.0) if f.has("gps_vertical_noise_m")
+        else None,
+        gps_altitude_drift_m=f.number("gps_altitude_drift_m", 0.0, -1000.0, 1000.0),
         attitude_jitter_deg=f.number("attitude_jitter_deg", 1.0, 0.0, 10.0),
         position_jitter_m=f.number("position_jitter_m", 0.2, 0.0, 10.0),
         margin_m=f.number("margin_m", 0.0, 0.0, 500.0),

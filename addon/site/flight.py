@@ -158,6 +158,23 @@ def plan(spec: SiteSpec, ground_z: float) -> list[Shot]:
     return shots
 
 
+def gps_errors(spec: SiteSpec, n_shots: int, rng: np.random.Generator) -> np.ndarray:
+    """(N, 3) ENU metres added to the true camera centres to make the photos' GPS, in flying order.
+
+    The spec's noise model: independent normal errors with `gps_noise_m` east and north and
+    `gps_vertical_noise_m` up (1.5 x the horizontal when not given), plus an altitude drift growing
+    linearly from 0 at the first photo to `gps_altitude_drift_m` at the last, as a consumer camera's
+    barometric or GPS height wanders over a flight. The draws are those made before the drift existed,
+    so a spec without the newer keys gives the same positions as before.
+    """
+    fl = spec.flight
+    vertical = 1.5 * fl.gps_noise_m if fl.gps_vertical_noise_m is None else fl.gps_vertical_noise_m
+    noise = rng.normal(0.0, 1.0, (n_shots, 3)) * np.array([fl.gps_noise_m, fl.gps_noise_m, vertical])
+    if fl.gps_altitude_drift_m and n_shots > 1:
+        noise[:, 2] += fl.gps_altitude_drift_m * np.linspace(0.0, 1.0, n_shots)
+    return noise
+
+
 def _jitter(rng: np.random.Generator, degrees: float) -> np.ndarray:
     """A small random rotation (roll, pitch, yaw about the camera axes), as a gimbal holds it."""
     if degrees <= 0:

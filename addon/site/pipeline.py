@@ -25,7 +25,7 @@ from ...core.errors import InputError
 from ...core.plyio import GeoOrigin, PointCloud, make_points
 from ...core.site_spec import SiteSpec, load_spec
 from ...core.tables import load_classes
-from . import build, render, truth
+from . import build, flight, render, truth
 from .layout import Site, build_site
 
 STREAM_GPS = 6
@@ -50,12 +50,10 @@ def _plain_progress(items: list, description: str) -> Iterable:
 
 
 def gps_positions(site: Site) -> tuple[np.ndarray, np.ndarray]:
-    """(true camera centres (N, 3), GPS noise (N, 3)) in local ENU metres; vertical noise 1.5x horizontal."""
+    """(true camera centres (N, 3), GPS error (N, 3)) in local ENU metres; the spec's noise model is in
+    flight.gps_errors."""
     centres = np.array([s.center for s in site.shots])
-    sigma = site.spec.flight.gps_noise_m
-    rng = np.random.default_rng([site.spec.seed, STREAM_GPS])
-    noise = rng.normal(0.0, 1.0, centres.shape) * np.array([sigma, sigma, 1.5 * sigma])
-    return centres, noise
+    return centres, flight.gps_errors(site.spec, len(centres), np.random.default_rng([site.spec.seed, STREAM_GPS]))
 
 
 def _paths(sitedir: Path, name: str) -> dict[str, Path]:
@@ -112,6 +110,9 @@ def write_static_truth(site: Site, sitedir: Path) -> dict:
                    "fx_px": site.intrinsics.fx},  # fmt: skip
         "lighting": site.lighting.__dict__,
         "gps_noise_m": spec.flight.gps_noise_m,
+        **({"gps_vertical_noise_m": spec.flight.gps_vertical_noise_m} if spec.flight.gps_vertical_noise_m is not None
+           else {}),
+        **({"gps_altitude_drift_m": spec.flight.gps_altitude_drift_m} if spec.flight.gps_altitude_drift_m else {}),
         "shots": [
             {"name": s.name, "kind": s.kind, "line": s.line, "center_m": [float(v) for v in c],
              "gps_error_m": [float(v) for v in e]}
