@@ -184,16 +184,12 @@ class LineProgress:
         if match is None and ending == "\n":
             self.stream.write(piece + "\n")  # ordinary text
             return
-        # A redraw: the bar's name is what comes before its first colon.
+        # A redraw, ended by the next one's "\r" or, where bars are stacked (tqdm's position), by the
+        # "\n" that moves to the next bar's line. The bar's name is what comes before its first colon.
         bar = (match.group("desc") if match else piece.split(":", 1)[0]).strip()
         pct = int(match.group("pct")) if match else -1
         now = time.monotonic()
         last = self._last.get(bar)
-        if ending == "\n":  # a bar closed with leave=True: its final state, unless just written
-            self._last.pop(bar, None)
-            if last is None or last[0] != pct or pct < 0:
-                self.stream.write(piece + "\n")
-            return
         if pct >= 0:
             # A new bar of the same name starts lower than the last one ended: a new series.
             due = last is None or pct < last[0] or pct >= last[0] + self.step or (pct == 100 and last[0] != 100)
@@ -207,7 +203,9 @@ class LineProgress:
     def finish(self) -> None:
         """Write what is left of a line not ended yet."""
         rest, self._buffer = self._buffer.strip(), ""
-        if rest:
+        if _STATUS.match(rest):
+            self._piece(rest, "\r")  # a bar's last redraw: a line only if due
+        elif rest:
             self.stream.write(rest + "\n")
         self.stream.flush()
 

@@ -94,8 +94,8 @@ def test_a_killed_render_still_gives_export_and_report_which_say_why(tmp_path, m
         (out / "oblique_class.png").write_bytes(PNG)
         return subprocess.CompletedProcess(command, 0)
 
-    monkeypatch.setattr(sys.modules["debris_twin.cli_run"], "subprocess",
-                        SimpleNamespace(run=lambda command, check: calls.append("render") or renders(command)))  # fmt: skip
+    rendered = SimpleNamespace(run=lambda command, check: calls.append("render") or renders(command))
+    monkeypatch.setattr(sys.modules["debris_twin.cli_run"], "subprocess", rendered)
     calls.clear()
     assert args.func(args) == 0
     assert calls == ["render", "export", "report"]
@@ -165,6 +165,35 @@ def test_progress_to_a_log_is_a_line_every_few_percent():
     assert all(5 <= b - a <= 6 for a, b in zip(first, first[1:], strict=False))
     second = [line for line in lines[lines.index("a warning of the stage") + 1 :] if line.startswith("stereo")]
     assert second[0].startswith("stereo:   0%") and second[-1].startswith("stereo: 100%") and len(second) == 11
+
+
+def test_stacked_bars_each_give_their_own_lines_once():
+    from tqdm import tqdm
+
+    from debris_twin.runwatch import LineProgress
+
+    log = io.StringIO()
+    stream = LineProgress(log, step=10)
+    outer = tqdm(total=4, desc="reconstruct", file=stream, mininterval=0)
+    for _ in range(4):
+        # reconstruct's bar stays while the stereo's draws below it (position 1: "\n" and cursor moves)
+        for _ in tqdm(range(50), desc="stereo", file=stream, mininterval=0, leave=False, position=1):
+            outer.refresh()
+        outer.update()
+    outer.close()
+    lines = log.getvalue().splitlines()
+    stereo = [int(m) for line in lines for m in re.findall(r"^stereo:\s+(\d+)%", line)]
+    # Four series of 0, 10, .., 100, each percentage once per series.
+    assert len(stereo) == 4 * 11 and stereo[:11] == list(range(0, 101, 10)), stereo
+    assert [int(m) for line in lines for m in re.findall(r"^reconstruct:\s+(\d+)%", line)] == [0, 25, 50, 75, 100]
+    # A redraw ended by the line feed that moves to a stacked bar's line is a redraw, not a last state:
+    # the same percentage again, seconds later, is not written again (seen in a demo run's log).
+    log = io.StringIO()
+    stream = LineProgress(log, step=5)
+    for elapsed, done in ((15, 5), (27, 5), (32, 9), (47, 9)):
+        stream.write(f"\n\rstereo:  {100 * done // 30}%|##   | {done}/30 [00:{elapsed}<00:57,  2.32s/view]\x1b[A")
+    stream.finish()
+    assert [line.split("|")[0] for line in log.getvalue().splitlines()] == ["stereo:  16%", "stereo:  30%"]
 
 
 def test_run_says_each_stage_and_its_time_and_draws_bars_when_logged(tmp_path, monkeypatch, capsys):
