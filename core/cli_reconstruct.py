@@ -53,6 +53,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     _scale_from(p)
     p.add_argument("--gps-threshold", type=float, default=d.gps_threshold, metavar="M",
                    help="camera centres farther than this from their GPS position are outliers (default %(default)s)")
+    p.add_argument("--strict-georef", action="store_true",
+                   help="refuse a GPS georeference that cannot be trusted (under half the cameras agree with it, or "
+                   "a scale uncertain by over 3 %%) instead of warning")  # fmt: skip
     p.add_argument("--camera-model", default=d.camera_model, choices=("SIMPLE_RADIAL", "RADIAL", "OPENCV"),
                    help="camera model shared by all images (default %(default)s)")  # fmt: skip
     p.add_argument("--refine-focal", action=argparse.BooleanOptionalAction, default=None,
@@ -99,7 +102,7 @@ def run_reconstruct(args: argparse.Namespace) -> int:
         geo=args.geo, gcp=args.gcp, scale_from=tuple(args.scale_from) if args.scale_from else None,
         gps_threshold=args.gps_threshold, camera_model=args.camera_model, refine_focal=args.refine_focal,
         allow_mixed_cameras=args.allow_mixed_cameras, seed=args.seed, workers=args.workers,
-        mvs_max_sources=args.mvs_sources, fusion_memory_gb=args.fusion_memory,
+        mvs_max_sources=args.mvs_sources, fusion_memory_gb=args.fusion_memory, strict_georef=args.strict_georef,
     )  # fmt: skip
     result = reconstruct(args.images, args.workdir, options, progress=not args.no_progress, verbose=args.verbose)
     for warning in result.warnings:
@@ -114,6 +117,14 @@ def run_reconstruct(args: argparse.Namespace) -> int:
     elif g.get("source") in ("exif", "geo.txt", "gcp"):
         origin = result.geo.to_json() if result.geo else "none"
         print(f"georeferenced from {g['source']}: rms {g.get('rms_m', float('nan')):.2f} m; origin {origin}")
+        if g.get("horizontal_rms_m") is not None:
+            sigma = g.get("scale_sigma")
+            print(f"  {g['cameras_used']} of {g['images_with_gps']} cameras fitted, {g['inliers']} within "
+                  f"{result.report['options']['gps_threshold']:g} m; level from {g['level_from']}; residuals "
+                  f"{g['horizontal_rms_m']:.2f} m horizontal, "
+                  + (f"{g['vertical_rms_m']:.2f} m vertical" if g.get("vertical_rms_m") is not None else "no heights")
+                  + f"; altitude drift {g['altitude_drift_m']:+.1f} m ({g['time_order']} order); scale "
+                  + (f"+/- {100 * sigma:.1f} %" if sigma is not None else "sigma unknown"))  # fmt: skip
     for name, st in result.report["stages"].items():
         print(f"  {name:<10} {st.get('seconds', 0):8.1f} s  {st.get('peak_rss_mb', 0):7.0f} MB"
               + ("  (unchanged, skipped)" if st.get("skipped") else ""))  # fmt: skip

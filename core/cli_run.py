@@ -53,6 +53,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="render class and energy views with Blender (default on)")  # fmt: skip
     p.add_argument("--geo", type=Path, default=None, help="OpenDroneMap geo.txt, passed to reconstruct")
     p.add_argument("--gcp", type=Path, default=None, help="ground control points, passed to reconstruct")
+    p.add_argument("--strict-georef", action="store_true",
+                   help="passed to reconstruct: stop when the GPS georeference cannot be trusted")  # fmt: skip
     p.add_argument("--max-image-size", type=int, default=None, help="passed to reconstruct")
     p.add_argument("--dense-size", type=int, default=None, metavar="PX",
                    help="passed to reconstruct: longest side of the dense images (default: from the GSD)")  # fmt: skip
@@ -325,6 +327,8 @@ def _run(args: argparse.Namespace, images: list[Path]) -> int:
             reconstruct += [flag, str(value)]
     if args.fusion_memory is None and args.memory is not None:
         reconstruct += ["--fusion-memory", str(_fusion_memory(args))]
+    if args.strict_georef:
+        reconstruct.append("--strict-georef")
     imported = _imported(work)
     if imported is not None:
         # The user's own reconstruction (OpenDroneMap, Metashape, COLMAP) is the input here: running

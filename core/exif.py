@@ -24,6 +24,7 @@ import numpy as np
 from .atomic import atomic_write
 from .errors import InputError
 from .georef import LocalFrame
+from .images import focal_px_from_exif
 
 GPS_IFD = 0x8825
 EXIF_IFD = 0x8769
@@ -217,6 +218,7 @@ def read_exif(path: str | os.PathLike[str]) -> ReadMeta:
     try:
         with Image.open(path) as image:
             exif = image.getexif()
+            width = image.size[0]
     except OSError as exc:
         raise InputError(f"{path}: cannot read image ({exc})") from None
     gps = exif.get_ifd(GPS_IFD)
@@ -236,9 +238,9 @@ def read_exif(path: str | os.PathLike[str]) -> ReadMeta:
     ex = exif.get_ifd(EXIF_IFD)
     focal = _rational(ex[_TAG_FOCAL]) if _TAG_FOCAL in ex else None
     focal35 = int(ex[_TAG_FOCAL35]) if _TAG_FOCAL35 in ex else None
-    focal_px = None
-    if focal is not None and _TAG_FPX in ex and int(ex.get(_TAG_FPUNIT, 0)) == _FPUNIT_MM:
-        focal_px = focal * _rational(ex[_TAG_FPX])
+    # Any of EXIF's focal-plane units (inch, cm, mm), as compact cameras write inches.
+    focal_px = focal_px_from_exif(focal, _rational(ex[_TAG_FPX]) if _TAG_FPX in ex else None, ex.get(_TAG_FPUNIT),
+                                  ex.get(_TAG_PIXX), width)  # fmt: skip
     return ReadMeta(lat, lon, alt, focal, focal35, focal_px)
 
 

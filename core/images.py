@@ -30,6 +30,8 @@ class ImageInfo:
     lon: float | None
     alt: float | None
     sha1: str
+    focal_px: float | None = None  # from FocalLength and FocalPlaneXResolution (see focal_px_from_exif)
+    time: str | None = None  # EXIF DateTimeOriginal ('YYYY:MM:DD HH:MM:SS', '.ff' with SubSecTimeOriginal)
 
     @property
     def has_gps(self) -> bool:
@@ -101,6 +103,34 @@ def _gps(exif: object) -> tuple[float | None, float | None, float | None]:
     return lat, lon, alt
 
 
+# FocalPlaneResolutionUnit: 2 inch, 3 cm, 4 mm (EXIF 2.3; 1, "no unit", is read as inch as exiftool does).
+FOCAL_PLANE_UNIT_MM = {1: 25.4, 2: 25.4, 3: 10.0, 4: 1.0}
+
+
+def focal_px_from_exif(focal_mm: float | None, plane_x_resolution: float | None, unit: object,
+                       exif_width: object, width: int) -> float | None:  # fmt: skip
+    """Focal length in pixels of the stored image from FocalLength (mm) and FocalPlaneXResolution (pixels per
+    unit on the sensor, of the image as the camera wrote it: PixelXDimension wide, rescaled to `width`).
+
+    A Canon PowerShot: 4.5 mm at 16,393 px per inch, 2,904 px on its 4,000 px side. None when a value is
+    missing or not positive, or the unit is not one EXIF defines.
+    """
+    per_mm = FOCAL_PLANE_UNIT_MM.get(int(unit)) if isinstance(unit, int) else None
+    if not focal_mm or not plane_x_resolution or per_mm is None or focal_mm <= 0 or plane_x_resolution <= 0:
+        return None
+    written = _rational(exif_width)
+    resize = width / written if written and written > 0 else 1.0
+    return focal_mm * plane_x_resolution / per_mm * resize
+
+
+def _capture_time(sub: object) -> str | None:
+    stamp = _clean(sub.get(36867))  # type: ignore[attr-defined]  (DateTimeOriginal)
+    if not stamp:
+        return None
+    fraction = _clean(sub.get(37521))  # type: ignore[attr-defined]  (SubSecTimeOriginal)
+    return f"{stamp}.{fraction}" if fraction.isdigit() else stamp
+
+
 def read_image_info(path: Path, name: str) -> ImageInfo:
     """Decode one image fully and read its EXIF; raises ValueError with the reason if unusable."""
     from PIL import ExifTags, Image, UnidentifiedImageError
@@ -126,10 +156,13 @@ def read_image_info(path: Path, name: str) -> ImageInfo:
         # Features and poses would be computed on the stored pixels while viewers rotate them.
         raise ValueError(f"EXIF orientation {orientation} (rotated); save the image upright first")
     lat, lon, alt = _gps(exif)
+    focal_mm = _rational(sub.get(37386))
     return ImageInfo(
         name=name, width=width, height=height, make=_clean(exif.get(271)), model=_clean(exif.get(272)),
-        focal_mm=_rational(sub.get(37386)), focal_35mm=_rational(sub.get(41989)),
+        focal_mm=focal_mm, focal_35mm=_rational(sub.get(41989)),
         lat=lat, lon=lon, alt=alt, sha1=hashlib.sha1(data).hexdigest(),
+        focal_px=focal_px_from_exif(focal_mm, _rational(sub.get(41486)), sub.get(41488), sub.get(40962), width),
+        time=_capture_time(sub),
     )  # fmt: skip
 
 

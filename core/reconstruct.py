@@ -72,6 +72,7 @@ from .georef import (
     triangulate_rays,
     umeyama,
 )
+from .georef_fit import capture_order, fit_gps, fit_info, trust, untrusted_warning
 from .images import ImageInfo, Rejected, camera_groups, scan_images
 from .mvs import MvsOptions
 from .plyio import GeoOrigin, PointCloud, make_points, write_ply
@@ -107,6 +108,7 @@ class ReconstructOptions:
     scale_from: tuple[float, ...] | None = None  # x1 y1 z1 x2 y2 z2 distance, in the unscaled output frame
     gps_threshold: float = 5.0  # m: RANSAC inlier distance between camera centre and GPS position
     gcp_threshold: float = 1.0  # m: same for control points
+    strict_georef: bool = False  # refuse a GPS georeference that cannot be trusted (see georef_fit.trust)
     allow_mixed_cameras: bool = False
     fusion_min_pixels: int = 2
     fusion_max_reproj_error: float = 2.0
@@ -383,10 +385,20 @@ def focal_prior(images: list[ImageInfo]) -> float | None:
     height, so every volume, by about 20 %. Held at the EXIF value, the ground agrees with the
     OpenDroneMap reference to a few decimetres.
     """
+    return focal_prior_source(images)[0]
+
+
+def focal_prior_source(images: list[ImageInfo]) -> tuple[float | None, str]:
+    """focal_prior and where it came from: the 35 mm equivalent when every image has one and they agree,
+    else FocalLength with FocalPlaneXResolution (compact cameras write no 35 mm value), else none."""
     values = {round(im.focal_35mm / 36.0 * max(im.width, im.height), 3) for im in images if im.focal_35mm}
-    if len(values) != 1 or any(not im.focal_35mm for im in images):
-        return None
-    return values.pop()
+    if len(values) == 1 and all(im.focal_35mm for im in images):
+        return values.pop(), "EXIF 35 mm equivalent"
+    # The focal plane resolution is in pixels along the image's x axis; scaled to the longest side like f35.
+    values = {round(im.focal_px * max(im.width, im.height) / im.width, 3) for im in images if im.focal_px}
+    if len(values) == 1 and all(im.focal_px for im in images):
+        return values.pop(), "EXIF focal length and focal plane resolution"
+    return None, "COLMAP default (no EXIF 35 mm focal length or focal plane resolution)"
 
 
 def _camera_params(model: str, f: float, width: int, height: int) -> str:
@@ -638,6 +650,7 @@ def _georeference(sfm: Path, out: Path, images: dict[str, ImageInfo], geo_positi
                 names.append(im.name)
                 pos.append(p)
         if len(pos) >= 3:
+            tau, time_order = capture_order(names, [images[n].time if n in images else None for n in names])
             pos_a = np.array(pos, np.float64)
             frame = LocalFrame.around(pos_a[:, 0], pos_a[:, 1], pos_a[:, 2])
             enu = frame.enu_from_geodetic(pos_a[:, 0], pos_a[:, 1], pos_a[:, 2])
@@ -647,14 +660,26 @@ def _georeference(sfm: Path, out: Path, images: dict[str, ImageInfo], geo_positi
             if spread < 3 * options.gps_threshold / 5:
                 warnings.append(f"GPS positions spread over only {spread:.1f} m: too little for a scale; unscaled")
                 frame = None
-            elif is_collinear(enu):
+            # The vertical from the photos, the rest from the horizontal GPS (see georef_fit); a 3D fit to the
+            # GPS only where the photos give no vertical (no nadir group and no ground plane).
+            fit = None if frame is None else fit_gps(
+                C, np.array([by[n].viewing_direction() for n in names]), enu, tau, options.gps_threshold,
+                np.array([pt.xyz for pt in rec.points3D.values()]).reshape(-1, 3), seed=options.seed)  # fmt: skip
+            if fit is not None:
+                sim = fit.similarity
+                info, fit_warnings = fit_info(fit, names, time_order, options.gps_threshold)
+                info["source"] = "geo.txt" if geo_positions else "exif"
+                warnings.extend(fit_warnings)
+            elif frame is not None and is_collinear(enu):
                 dirs = np.array([by[n].viewing_direction() for n in names])
                 sim = _nadir_fix(C, enu, dirs)
                 inliers = np.ones(len(names), bool)
                 warnings.append("GPS positions lie on one line: the roll about it assumes nadir views")
-            else:
+            elif frame is not None:
                 sim, inliers = ransac_similarity(C, enu, options.gps_threshold, seed=options.seed)
-            if frame is not None:
+                warnings.append("the photos give no vertical (no group of nadir photos, no ground plane): levelled "
+                                "by the GPS altitudes")  # fmt: skip
+            if frame is not None and fit is None:
                 res = np.linalg.norm(sim.apply(C) - enu, axis=1)
                 rejected_gps = [n for n, ok in zip(names, inliers, strict=True) if not ok]
                 if rejected_gps:
@@ -669,7 +694,12 @@ def _georeference(sfm: Path, out: Path, images: dict[str, ImageInfo], geo_positi
                     "scale_sigma": _rounded(scale_sigma(enu[inliers], res[inliers])),
                     "residuals_m": {n: round(float(r), 4) for n, r in zip(names, res, strict=True)},
                     "gps_outliers": rejected_gps,
+                    "fit": "3d similarity to GPS", "level_from": "gps altitude",
                 }
+                info["untrusted_reason"] = trust(len(names), info["inliers"], info["scale_sigma"])
+                info["trusted"] = info["untrusted_reason"] is None
+                if info["untrusted_reason"]:
+                    warnings.append(untrusted_warning(info["untrusted_reason"]))
         elif options.gcp is None:
             warnings.append(f"only {len(pos)} registered image(s) have GPS: the reconstruction is not metric")
     unscaled = frame is None
@@ -1073,14 +1103,14 @@ def reconstruct(images_dir: str | os.PathLike[str], workdir: str | os.PathLike[s
         by_name = {im.name: im for im in images}
         db = workdir / "database.db"
         prior_pos = {k: v for k, v in geo_positions.items() if v[2] is not None and k in by_name}
-        focal = focal_prior(images) if len(groups) == 1 else None
+        mixed_default = (None, "COLMAP default (mixed cameras)")
+        focal, focal_source = focal_prior_source(images) if len(groups) == 1 else mixed_default
         refine_focal = focal is None if options.refine_focal is None else options.refine_focal
-        report["camera"] = {"focal_prior_px": focal, "focal_source": "EXIF 35 mm equivalent" if focal else
-                            "COLMAP default (no EXIF 35 mm focal length)", "refine_focal": refine_focal}  # fmt: skip
+        report["camera"] = {"focal_prior_px": focal, "focal_source": focal_source, "refine_focal": refine_focal}
         if focal is None:
-            warnings.append("no EXIF 35 mm focal length: the focal length is self-calibrated, which over flat ground "
-                            "seen straight down leaves the vertical scale uncertain (use GCPs or oblique "
-                            "views)")  # fmt: skip
+            warnings.append("no EXIF 35 mm focal length or focal plane resolution: the focal length is "
+                            "self-calibrated, which over flat ground seen straight down leaves the vertical scale "
+                            "uncertain (use GCPs or oblique views)")  # fmt: skip
         k_feat, feat = stages.run(
             "features",
             {"images": [(im.name, im.sha1) for im in images], "size": options.max_image_size,
@@ -1132,7 +1162,8 @@ def reconstruct(images_dir: str | os.PathLike[str], workdir: str | os.PathLike[s
         sparse = workdir / "sparse"
         georef_key = {"up": k_map, "geo": file_sha1(options.geo), "gcp": file_sha1(options.gcp),
                       "gps": {n: (by_name[n].lat, by_name[n].lon, by_name[n].alt) for n in registered},
-                      "scale_from": options.scale_from, "thr": (options.gps_threshold, options.gcp_threshold)}
+                      "scale_from": options.scale_from, "thr": (options.gps_threshold, options.gcp_threshold),
+                      "times": {n: by_name[n].time for n in registered}, "fit": 2}  # 2: level from the photos
         georef_warnings: list[str] = []
         k_geo, georef = stages.run("georef", georef_key, [sparse],
                                    lambda: {**_georeference(sfm, sparse, by_name, geo_positions, options,
@@ -1143,6 +1174,8 @@ def reconstruct(images_dir: str | os.PathLike[str], workdir: str | os.PathLike[s
         report["georef"] = {k: v for k, v in georef.items() if k != "warnings"}
         report["unscaled"] = unscaled
         save()
+        if options.strict_georef and georef.get("untrusted_reason"):
+            raise InputError(f"{untrusted_warning(georef['untrusted_reason'])} (refused: --strict-georef)")
         result = ReconstructionResult(workdir, report, registered, dict(sorted(rejected.items())), unscaled, geo, None,
                                       warnings)  # fmt: skip
         if dense_mode == "off":

@@ -140,6 +140,15 @@ def _outline_text(meta: dict) -> str:
             "held-out survey sites)")
 
 
+def _georef_warnings(workdir: Path) -> list[str]:
+    """The reconstruction's word that its GPS georeference cannot be trusted, for the report's warnings."""
+    from .georef_fit import untrusted_warning
+
+    path = workdir / "reconstruction.json"
+    reason = (json.loads(path.read_text()).get("georef") or {}).get("untrusted_reason") if path.is_file() else None
+    return [untrusted_warning(str(reason))] if reason else []
+
+
 def _survey_items(workdir: Path, meta: dict) -> list[str]:
     """How good the survey behind the twin is: photos used, ground sample, placement and scale, and the
     ground each network pixel covered against what its volume calibration assumed. Plain-language <li>s."""
@@ -170,7 +179,17 @@ def _survey_items(workdir: Path, meta: dict) -> list[str]:
         per_pixel, image_size = sample
         items.append(f"Ground sample: {100 * per_pixel:.1f} cm per photo pixel ({image_size} px photos).")
     source, rms = georef.get("source"), georef.get("rms_m")
-    if source in ("exif", "geo.txt") and rms is not None:
+    if source in ("exif", "geo.txt") and georef.get("horizontal_rms_m") is not None:
+        vertical = georef.get("vertical_rms_m")
+        items.append(f"Placed by the photos' GPS: level from the {html.escape(str(georef.get('level_from')))}, "
+                     f"heading, scale and position from the horizontal GPS of {georef.get('cameras_used')} of "
+                     f"{georef.get('images_with_gps')} photos ({georef.get('inliers')} within "
+                     f"{recon.get('options', {}).get('gps_threshold', 5):g} m), which agree with the reconstruction "
+                     f"within {georef['horizontal_rms_m']:.2f} m RMS horizontally"
+                     + (f" and {vertical:.2f} m vertically after the GPS altitude's drift of "
+                        f"{georef.get('altitude_drift_m', 0):+.1f} m over the flight" if vertical is not None else "")
+                     + ": positions are good to about that, not to survey grade.")  # fmt: skip
+    elif source in ("exif", "geo.txt") and rms is not None:
         items.append(f"Placed by the drone's GPS ({georef.get('inliers', '?')} photos), which agrees with the "
                      f"reconstruction within {rms:.2f} m RMS: positions are good to about that, not to survey "
                      "grade.")  # fmt: skip
@@ -332,7 +351,7 @@ def write_report(workdir: str | os.PathLike[str], out: str | os.PathLike[str] | 
                  "buildings or under trees is missed. Objects of one class that touch are counted as one.</li>"
                  "<li>Flight speeds assume nothing holds the object but its weight; ties and ballast raise them.</li>"
                  "</ul>")  # fmt: skip
-    cautions = [str(w) for w in meta.get("warnings") or []]
+    cautions = [str(w) for w in meta.get("warnings") or []] + _georef_warnings(workdir)
     if cautions:
         parts.append("<h2 class='flow'>Warnings from the measurement</h2><ul>"
                      + "".join(f"<li>{html.escape(w)}</li>" for w in cautions) + "</ul>")  # fmt: skip
