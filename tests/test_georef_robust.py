@@ -291,3 +291,29 @@ def test_demo_with_a_drifting_gps_end_to_end(tmp_path, capsys):
     assert main(args + ["--strict-georef"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "refused: --strict-georef" in err[0] and "Traceback" not in err[0]
+
+
+def test_report_gives_the_fit_and_says_when_it_cannot_be_trusted(tmp_path):
+    import shutil
+
+    from debris_twin.cli import main
+
+    shutil.copy(SCENES / "demo_labelled.ply", tmp_path / "c.ply")
+    out = tmp_path / "out"
+    assert main(["measure", str(tmp_path / "c.ply"), "-o", str(out)]) == 0 and main(["risk", str(out)]) == 0
+    georef = {"source": "exif", "fit": "level from photos, horizontal GPS", "level_from": "nadir photos",
+              "images_with_gps": 75, "cameras_used": 75, "inliers": 25, "rms_m": 7.1, "horizontal_rms_m": 6.52,
+              "vertical_rms_m": 2.76, "altitude_drift_m": 98.3, "scale_sigma": 0.0065, "trusted": False,
+              "untrusted_reason": "only 25 of 75 cameras agree with the GPS fit"}  # fmt: skip
+    (out / "reconstruction.json").write_text(json.dumps({"georef": georef, "options": {"gps_threshold": 5.0}}))
+    assert main(["report", str(out)]) == 0
+    page = (out / "report.html").read_text()
+    survey = page.split("How good the survey is")[1].split("</ul>")[0]
+    assert "horizontal GPS of 75 of 75 photos (25 within 5 m)" in survey and "6.52 m RMS horizontally" in survey
+    assert "2.76 m vertically after the GPS altitude&#x27;s drift of +98.3 m" in survey or \
+        "2.76 m vertically after the GPS altitude's drift of +98.3 m" in survey  # fmt: skip
+    warnings = page.split("Warnings from the measurement")[1].split("</ul>")[0]
+    assert "georeference not trusted: only 25 of 75 cameras agree with the GPS fit" in warnings and "--gcp" in warnings
+    georef.update(trusted=True, untrusted_reason=None)
+    (out / "reconstruction.json").write_text(json.dumps({"georef": georef}))
+    assert main(["report", str(out)]) == 0 and "not trusted" not in (out / "report.html").read_text()
