@@ -89,8 +89,9 @@ def nadir_cluster(view_dirs: np.ndarray) -> np.ndarray:
     survey (oblique passes look 20-45 degrees off it, each pass its own way)."""
     d = _unit(np.asarray(view_dirs, np.float64))
     cos = math.cos(math.radians(NADIR_CONE_DEG))
-    seed = int(np.argmax((d @ d.T > cos).sum(axis=1)))
-    centre = d[seed]
+    # The photo with most others in its cone starts the group (2,000 candidates at most: the count is N^2).
+    candidates = d if len(d) <= 2000 else d[np.random.default_rng(0).choice(len(d), 2000, replace=False)]
+    centre = candidates[int(np.argmax((candidates @ d.T > cos).sum(axis=1)))]
     mask = d @ centre > cos
     for _ in range(5):  # the group's mean, not its best-connected photo, is its direction
         centre = _unit(d[mask].mean(axis=0))

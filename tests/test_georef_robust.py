@@ -317,3 +317,18 @@ def test_report_gives_the_fit_and_says_when_it_cannot_be_trusted(tmp_path):
     georef.update(trusted=True, untrusted_reason=None)
     (out / "reconstruction.json").write_text(json.dumps({"georef": georef}))
     assert main(["report", str(out)]) == 0 and "not trusted" not in (out / "report.html").read_text()
+
+
+@pytest.mark.skipif(not (DEMO / "images").is_dir(), reason="scenes/demo is not rendered here")
+def test_run_passes_strict_georef_on(tmp_path, monkeypatch):
+    import debris_twin.cli as cli
+
+    calls = []
+    monkeypatch.setattr(cli, "main", lambda argv: calls.append(list(argv)) or 0)
+    for extra, expected in (([], False), (["--strict-georef"], True)):
+        calls.clear()
+        args = cli.build_parser().parse_args(["run", str(DEMO / "images"), "-o", str(tmp_path / f"w{expected}"),
+                                              "--truth-labels", str(DEMO / "truth" / "labels"), "--no-render"]
+                                             + extra)  # fmt: skip
+        assert args.func(args) == 0
+        assert calls[0][0] == "reconstruct" and ("--strict-georef" in calls[0]) is expected
