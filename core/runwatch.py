@@ -69,7 +69,7 @@ def tree_rss(pid: int | None = None) -> float | None:
 class MemoryWatch:
     """Peaks while a block runs: this process with its descendants, and the machine's memory in use."""
 
-    def __init__(self, interval: float = 0.5) -> None:
+    def __init__(self, interval: float = 0.2) -> None:
         self.interval = interval
         self.stage_peak: float | None = None
         self.machine_peak: float | None = None
@@ -91,6 +91,10 @@ class MemoryWatch:
             self.sample()
 
     def __enter__(self) -> MemoryWatch:
+        try:  # this process's own peak from here on, exactly (Linux 4.0+: "5" resets VmHWM)
+            Path("/proc/self/clear_refs").write_text("5")
+        except OSError:
+            pass
         self.sample()
         self._thread = threading.Thread(target=self._loop, daemon=True)
         self._thread.start()
@@ -100,6 +104,13 @@ class MemoryWatch:
         self._stop.set()
         if self._thread is not None:
             self._thread.join()
+        # A peak between two samples: this process's own is known exactly, its workers' are not.
+        try:
+            status = Path("/proc/self/status").read_text()
+            own = int(next(line for line in status.splitlines() if line.startswith("VmHWM:")).split()[1]) * 1024
+        except (OSError, StopIteration, ValueError, IndexError):
+            return
+        self.stage_peak = max(self.stage_peak or 0.0, float(own))
 
     def record(self) -> dict:
         """The peaks for run.json, in GB (what is unknown is left out)."""

@@ -140,6 +140,16 @@ def test_the_memory_watch_counts_the_stages_worker_processes():
     own = watch.stage_peak
     assert record["peak_memory_gb"] >= 0.19 and own > 200 * 2**20
     assert 0 < record["machine_memory_in_use_gb"] <= watch.machine_total / GB
+    # A peak of this process between two samples counts too, and the next stage starts from its own.
+    import numpy as np
+
+    with MemoryWatch(interval=60) as watch:
+        block = np.ones(300 * 2**20 // 8)
+        del block
+    with MemoryWatch(interval=60) as after:
+        pass
+    if Path("/proc/self/clear_refs").exists():
+        assert watch.stage_peak > 300 * 2**20 and after.stage_peak < watch.stage_peak - 250 * 2**20
 
 
 def test_progress_to_a_log_is_a_line_every_few_percent():
