@@ -85,9 +85,11 @@ def run(args: argparse.Namespace) -> int:
     for warning in warnings:
         print(f"{PROG}: warning: {args.ply}: {warning}", file=sys.stderr)
     if "dt_thinned_to_m" in obj:
+        width, height = args.resolution
+        why = (f"--max-points {budget:,}" if args.max_points is not None
+               else f"{budget:,}: {cloudprep.RENDER_POINTS_PER_PIXEL:g} per pixel of {width}x{height}")  # fmt: skip
         print(f"{PROG}: drawing {obj['dt_points']:,} of the {obj['dt_points_in_file']:,} points, one per "
-              f"{100 * obj['dt_thinned_to_m']:.1f} cm cube (--max-points {budget:,}: enough for "
-              f"{args.resolution[0]}x{args.resolution[1]})")  # fmt: skip
+              f"{100 * obj['dt_thinned_to_m']:.1f} cm cube (at most {why})")  # fmt: skip
     animation = args.animation.upper() if args.animation else None
     view = args.view or ("oblique" if animation else "both")
     job = pipeline.RenderJob(

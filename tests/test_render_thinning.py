@@ -106,7 +106,8 @@ def test_the_render_script_draws_a_thinned_cloud_and_says_so(tmp_path):
     budget = 2 * 64 * 48
     drawn = json.loads((out / "renders.json").read_text())["points"]
     assert drawn["in_file"] == len(cloud) and 0.6 * budget < drawn["drawn"] <= budget
-    assert f"of the {len(cloud):,} points, one per" in res.stdout and f"--max-points {budget:,}" in res.stdout
+    assert f"of the {len(cloud):,} points, one per" in res.stdout
+    assert f"(at most {budget:,}: 2 per pixel of 64x48)" in res.stdout
     assert (out / "top_ke_cat3.png").is_file()
     res = subprocess.run([sys.executable, str(SCRIPT), str(path), "-o", str(out), "--resolution", "64x48",
                           "--samples", "1", "--category", "3", "--view", "top", "--max-points", "0"],
