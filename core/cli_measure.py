@@ -10,14 +10,14 @@ from typing import TextIO
 
 import numpy as np
 
-from .debris_table import MEASURE_COLUMNS, write_table
+from .debris_table import MEASURE_COLUMNS, UNCLASSIFIED, write_table
 from .measure import MeasureParams, MeasureResult, measure_cloud
 from .plyio import PointCloud, read_ply, write_ply
 from .tables import load_classes
 
 # Per-object facts risk needs beyond debris.csv: a rod's length, and volume and mass unrounded.
 OBJECT_EXTRAS = ("id", "class_id", "volume_m3", "mass_kg", "length_m", "width_m", "base", "filled_share",
-                 "unsurveyed_share")
+                 "unsurveyed_share", "unclassified_reason", "mean_confidence", "mean_views", "top_roughness_m")
 STALE_AFTER_MEASURE = ("risk.ply", "heatmap_cat*.png", "heatmap_ke.png")
 
 
@@ -60,9 +60,11 @@ def measured_cloud(cloud: PointCloud, result: MeasureResult) -> PointCloud:
 def table_rows(result: MeasureResult) -> list[dict]:
     return [
         {
-            "id": o.id, "class": o.class_name, "n_points": o.n_points, "x": o.x, "y": o.y, "z": o.z,
-            "footprint_m2": o.footprint_m2, "height_m": o.height_m, "volume_m3": o.volume_m3,
-            "volume_err_m3": o.volume_err_m3, "mass_kg": o.mass_kg,
+            "id": o.id, "class": UNCLASSIFIED if o.is_unclassified else o.class_name, "n_points": o.n_points,
+            "x": o.x, "y": o.y, "z": o.z, "footprint_m2": o.footprint_m2, "height_m": o.height_m,
+            "volume_m3": o.volume_m3, "volume_err_m3": o.volume_err_m3,
+            "mass_kg": None if o.is_unclassified else o.mass_kg, "labelled_as": o.class_name,
+            "unclassified_reason": o.unclassified_reason,
         }  # fmt: skip
         for o in result.objects
     ]
@@ -73,8 +75,14 @@ def print_table(result: MeasureResult, stream: TextIO | None = None) -> None:
     print(f"{'id':>3} {'class':<16} {'volume m3':>10} {'+-':>7} {'mass kg':>9} {'footprint m2':>12} "
           f"{'height m':>8}  x, y (m)", file=stream)  # fmt: skip
     for o in result.objects:
-        print(f"{o.id:>3} {o.class_name:<16} {o.volume_m3:>10.3f} {o.volume_err_m3:>7.3f} {o.mass_kg:>9.1f} "
+        name = f"({o.class_name})" if o.is_unclassified else o.class_name
+        mass = f"{'-':>9}" if o.is_unclassified else f"{o.mass_kg:>9.1f}"
+        print(f"{o.id:>3} {name:<16} {o.volume_m3:>10.3f} {o.volume_err_m3:>7.3f} {mass} "
               f"{o.footprint_m2:>12.2f} {o.height_m:>8.2f}  {o.x:.1f}, {o.y:.1f}", file=stream)  # fmt: skip
+    unclassified = [o for o in result.objects if o.is_unclassified]
+    if unclassified:
+        print(f"in brackets: {len(unclassified)} unclassified (not ranked), the first: #{unclassified[0].id} "
+              f"{unclassified[0].unclassified_reason}", file=stream)  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .debris_table import MEASURE_COLUMNS, read_table, write_table
+from .debris_table import MEASURE_COLUMNS, is_unclassified, read_table, write_table
 from .errors import InputError
 from .heatmap import render_heatmap, shared_range, site_backdrop
 from .plyio import read_ply, write_ply
@@ -61,6 +61,11 @@ def run(args: argparse.Namespace) -> int:
     max_id = max((r["id"] for r in rows), default=0)
     ke_lut = {case.key: np.zeros(max_id + 1) for case in cases}
     for row in rows:
+        if is_unclassified(row):
+            # No class, so no density, unit or flight threshold: not rated rather than rated as what it is not.
+            out_rows.append({**{c: row[c] for c in MEASURE_COLUMNS}, **{f"{case.key}_J": None for case in cases},
+                             "flies_from_cat": None, "u_flight_mps": None})  # fmt: skip
+            continue
         debris = by_name.get(row["class"])
         if debris is None or not debris.is_debris:
             raise InputError(f"{outdir / 'debris.csv'}: object {row['id']}: class {row['class']!r} not in the table")
@@ -95,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
         if all(cloud.has(c) for c in ("red", "green", "blue")):
             rgb = np.column_stack([cloud.points[c] for c in ("red", "green", "blue")])
         value_range = shared_range(list(per_point.values()))
-        labels = [(r["x"], r["y"], str(r["id"])) for r in rows]
+        labels = [(r["x"], r["y"], str(r["id"])) for r in rows if not is_unclassified(r)]
         backdrop = site_backdrop(xyz, rgb)
         for case in cases:
             name = f"heatmap_{case.key[3:]}.png" if case.key != "ke" else "heatmap_ke.png"
@@ -105,7 +110,7 @@ def run(args: argparse.Namespace) -> int:
     write_table(outdir / "debris.csv", columns, out_rows)
 
     key = cases[len(cases) // 2].key
-    ranked = sorted(out_rows, key=lambda r: -r[f"{key}_J"])
+    ranked = sorted((r for r in out_rows if not is_unclassified(r)), key=lambda r: -r[f"{key}_J"])
     print(f"risk model: {args.model}; ranked by KE at {cases[len(cases) // 2].label}")
     header = " ".join(f"{case.key.replace('ke_', ''):>10}" for case in cases)
     print(f"{'rank':>4} {'id':>3} {'class':<16} {'mass kg':>9} {'U_f m/s':>8} {'flies':>5} {header}  (KE in kJ)")

@@ -93,7 +93,8 @@ def run_evaluate(args: argparse.Namespace) -> int:
         print(f"{o['truth']:<20} {o['class']:<16} {o['true_volume_m3']:>8.3f} {o['volume_m3']:>8.3f} "
               f"{100 * o['volume_error']:>+6.1f}%")  # fmt: skip
     s = result["summary"]
-    print(f"matched {s['matched']}, missed {s['missed']}, false {s['false']}; scale error "
+    print(f"matched {s['matched']}, missed {s['missed']}, false {s['false']}, unclassified "
+          f"{s.get('unclassified', 0)}; scale error "
           f"{100 * result.get('scale_error', float('nan')):+.2f} %; 3D label accuracy "
           f"{100 * result.get('label_accuracy', float('nan')):.1f} %, debris mean IoU "
           f"{_or_nan(result.get('debris_label_iou_mean')):.2f}")  # fmt: skip

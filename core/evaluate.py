@@ -22,7 +22,7 @@ import numpy as np
 
 from .atomic import atomic_write
 from .cameras import read_model
-from .debris_table import read_table
+from .debris_table import is_unclassified, read_table
 from .errors import InputError
 from .georef import LocalFrame, ransac_similarity, umeyama
 from .plyio import GeoOrigin, read_ply
@@ -115,7 +115,11 @@ def evaluate(workdir: str | os.PathLike[str], sitedir: str | os.PathLike[str], c
     _check_rendered(sitedir)
     truth = json.loads(truth_path.read_text())
     site_geo = GeoOrigin(**truth["geo_origin"])
-    rows = read_table(workdir / "debris.csv")
+    all_rows = read_table(workdir / "debris.csv")
+    # An unclassified object is not claimed as debris (core/plausibility.py): it is neither a find nor
+    # a false object, and a true object that only such an object covers is missed.
+    rows = [r for r in all_rows if not is_unclassified(r)]
+    unclassified = [r["id"] for r in all_rows if is_unclassified(r)]
     # risk.ply is measured.ply with the energies added: the same georeference, and the risk options.
     run_path = workdir / "risk.ply" if (workdir / "risk.ply").is_file() else workdir / "measured.ply"
     measured = read_ply(run_path)
@@ -176,7 +180,7 @@ def evaluate(workdir: str | os.PathLike[str], sitedir: str | os.PathLike[str], c
     false = [rows[i]["id"] for i in range(len(rows)) if i not in matched_r]
 
     result: dict = {"objects": sorted(objects, key=lambda o: o["truth"]), "missed": missed, "false_objects": false,
-                    **georef}  # fmt: skip
+                    "unclassified_objects": unclassified, **georef}  # fmt: skip
     cloud_path = sitedir / "truth" / "cloud.ply"
     labelled = workdir / "labelled.ply"
     if cloud_path.is_file() and labelled.is_file():
@@ -221,6 +225,7 @@ def evaluate(workdir: str | os.PathLike[str], sitedir: str | os.PathLike[str], c
             result["ranking"] = ranking
     errors = [abs(o["volume_error"]) for o in objects]
     result["summary"] = {"matched": len(objects), "missed": len(missed), "false": len(false),
+                         "unclassified": len(unclassified),
                          "median_abs_volume_error": float(np.median(errors)) if errors else None,
                          "stated_error": stated_error_coverage(objects)}  # fmt: skip
     with atomic_write(workdir / "evaluation.json", "w") as handle:

@@ -243,7 +243,9 @@ def write_geojson(path: str | os.PathLike[str], rows: list[dict], cloud: PointCl
         lon_lat = to_lon_lat(cloud.geo, np.vstack([ring, ring[:1]]), where)
         properties = {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in row.items()}
         for key, value in list(properties.items()):
-            if isinstance(value, str) and key != "class":
+            if value == "":  # not computed (an unclassified object's mass and energies): null, not text
+                properties[key] = None
+            elif isinstance(value, str) and key not in ("class", "labelled_as", "unclassified_reason"):
                 try:
                     properties[key] = float(value) if "." in value or "e" in value else int(value)
                 except ValueError:

@@ -69,6 +69,7 @@ import numpy as np
 
 from .errors import InputError
 from .ground import Plane, fit_height_plane_robust, fit_plane_ransac
+from .plausibility import Measured, assess, per_object_evidence
 from .plyio import PointCloud
 from .tables import ClassTable
 
@@ -131,6 +132,15 @@ class DebrisObject:
     length_m: float  # longest plan dimension (for the flight model of rods)
     width_m: float
     unsurveyed_share: float = 0.0  # of the ground within UNSURVEYED_RING_M that the cloud does not reach
+    # core/plausibility.py: "" when the object fits its class and the photos agree on it, else why not
+    unclassified_reason: str = ""
+    mean_confidence: float | None = None  # of its points' labels (None: the cloud has no confidence)
+    mean_views: float | None = None  # photos that see each of its points, on average
+    top_roughness_m: float | None = None  # spread of its top about a plane, inside its outline
+
+    @property
+    def is_unclassified(self) -> bool:
+        return bool(self.unclassified_reason)
 
 
 @dataclass
@@ -655,7 +665,23 @@ def _measure_component(
         "base": base_kind,
         "filled_share": float(weights[filled_flat].sum() / max(weights.sum(), 1e-12)),
         "unsurveyed_share": open_share,
+        "top_roughness": _top_roughness(footprint, measured, fr, fc, top[footprint] - base, gs),
     }
+
+
+def _top_roughness(footprint: np.ndarray, measured: np.ndarray, fr: np.ndarray, fc: np.ndarray,
+                   height: np.ndarray, gs: float) -> float | None:
+    """Robust spread (m) of an object's measured tops about the plane that fits them best, away from its
+    outline: a stack of sheets or a box has a flat top, a rock or a bush does not. None: too few cells."""
+    from scipy import ndimage
+
+    inner = ndimage.binary_erosion(footprint, iterations=1)[fr, fc] & measured[fr, fc]
+    if inner.sum() < 6:
+        return None
+    design = np.column_stack([fr[inner] * gs, fc[inner] * gs, np.ones(int(inner.sum()))])
+    coef, *_ = np.linalg.lstsq(design, height[inner], rcond=None)
+    residual = height[inner] - design @ coef
+    return float(1.4826 * np.median(np.abs(residual - np.median(residual))))
 
 
 def measure_cloud(
@@ -772,7 +798,30 @@ def measure_cloud(
                 remap[k] = len(records)
                 records.append(record)
         point_record[of_class] = remap[point_label]
-    return _result(records, point_record, xyz, q, plane, params, warnings, site.outline_sigma, scale)
+    result = _result(records, point_record, xyz, q, plane, params, warnings, site.outline_sigma, scale)
+    check_plausibility(result, cloud, classes)
+    return result
+
+
+def check_plausibility(result: MeasureResult, cloud: PointCloud, classes: ClassTable) -> None:
+    """Mark each object that is not physically of its class, or that the photos did not agree on, as
+    unclassified (core/plausibility.py), with the reason."""
+    has_votes = cloud.has("confidence") and cloud.has("n_views")
+    confidence, views = per_object_evidence(
+        result.instance, np.asarray(cloud.points["confidence"]) if has_votes else None,
+        np.asarray(cloud.points["n_views"]) if has_votes else None, len(result.objects))  # fmt: skip
+    for obj in result.objects:
+        if confidence is not None and views is not None:
+            obj.mean_confidence, obj.mean_views = float(confidence[obj.id]), float(views[obj.id])
+        obj.unclassified_reason = assess(
+            Measured(obj.class_name, obj.height_m, obj.length_m, obj.width_m,
+                     may_extend_beyond_cloud(obj.unsurveyed_share), obj.mean_confidence, obj.mean_views,
+                     obj.volume_m3 / obj.footprint_m2 if obj.footprint_m2 > 0 else None, obj.volume_m3,
+                     obj.volume_err_m3, obj.top_roughness_m), classes)  # fmt: skip
+    n_unclassified = sum(o.is_unclassified for o in result.objects)
+    if n_unclassified:
+        result.warnings.append(f"{n_unclassified} of {len(result.objects)} objects do not fit their class or were "
+                               "not seen as it by the photos: listed as unclassified, not ranked")  # fmt: skip
 
 
 def cloud_scale_sigma(cloud: PointCloud, params: MeasureParams, where: str) -> float | None:
@@ -853,6 +902,7 @@ def _result(
                 length_m=length,
                 width_m=width,
                 unsurveyed_share=rec["unsurveyed_share"],
+                top_roughness_m=rec["top_roughness"],
             )
         )
     volume_lut = np.zeros(len(records) + 1, dtype=np.float64)

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import atomic_write
-from .debris_table import read_table
+from .debris_table import is_unclassified, read_table
 from .errors import InputError
 from .georef import LocalFrame, ground_sample
 from .measure import may_extend_beyond_cloud
@@ -233,6 +233,36 @@ def _survey_items(workdir: Path, meta: dict) -> list[str]:
     return items
 
 
+UNCLASSIFIED_LISTED = 20  # the largest; all are in debris.csv and objects.geojson
+
+
+def _unclassified_section(rows: list[dict], classes: ClassTable, geo: GeoOrigin | None) -> str:
+    """Things the labels called debris that are not physically of that class, or that the photos did not
+    agree on: shown so that nothing is hidden, but with no mass or energy, since no class fits them."""
+    largest = sorted(rows, key=lambda r: -r["volume_m3"])[:UNCLASSIFIED_LISTED]
+    parts = ["<h2 class='flow'>Not ranked: objects that fit no debris class</h2>",
+             f"<p>{len(rows)} object(s) were labelled as debris, but their size is not that of the class, or most "
+             "photos that see them do not agree on it. They are most likely something else (a curb, a vehicle, "
+             "a precast box, a patch of dirt). Look at them on site if one could still be loose material."
+             + (f" The largest {UNCLASSIFIED_LISTED} are listed; all are in debris.csv." if len(rows) > len(largest)
+                else "") + "</p>",
+             "<table><thead><tr><th>id</th><th class='l'>labelled as</th><th class='l'>where (local m)</th>"
+             "<th class='l'>lat, lon</th><th>footprint m&sup2;</th><th>height m</th><th class='l'>why not ranked</th>"
+             "</tr></thead><tbody>"]  # fmt: skip
+    for r in largest:
+        try:
+            label = classes.by_name(str(r.get("labelled_as", ""))).label
+        except KeyError:
+            label = str(r.get("labelled_as", ""))
+        parts.append(f"<tr><td>{r['id']}</td><td class='l'>{html.escape(label)}</td>"
+                     f"<td class='l'>{r['x']:.1f}, {r['y']:.1f}</td>"
+                     f"<td class='l'>{_lat_lon(geo, r['x'], r['y'], r['z'])}</td>"
+                     f"<td>{r['footprint_m2']:.2f}</td><td>{r['height_m']:.2f}</td>"
+                     f"<td class='l'>{html.escape(str(r.get('unclassified_reason', '')))}</td></tr>")  # fmt: skip
+    parts.append("</tbody></table>")
+    return "".join(parts)
+
+
 def write_report(workdir: str | os.PathLike[str], out: str | os.PathLike[str] | None = None,
                  classes: ClassTable | None = None) -> Path:  # fmt: skip
     """Write WORKDIR/report.html (or `out`) from a work dir that has been through measure and risk."""
@@ -240,9 +270,12 @@ def write_report(workdir: str | os.PathLike[str], out: str | os.PathLike[str] | 
     out = Path(out) if out is not None else workdir / "report.html"
     classes = classes or load_classes()
     categories = load_categories()
-    rows = read_table(workdir / "debris.csv")
-    keys = [f"ke_cat{c.number}_J" for c in categories if rows and f"ke_cat{c.number}_J" in rows[0]]
-    if rows and not keys:
+    all_rows = read_table(workdir / "debris.csv")
+    # Objects that fit no class are listed apart and never ranked (core/plausibility.py).
+    unclassified = [r for r in all_rows if is_unclassified(r)]
+    rows = [r for r in all_rows if not is_unclassified(r)]
+    keys = [f"ke_cat{c.number}_J" for c in categories if all_rows and f"ke_cat{c.number}_J" in all_rows[0]]
+    if all_rows and not keys:
         raise InputError(f"{workdir / 'debris.csv'}: no per-category energies (run `debris-twin risk` first)")
     risk_path = workdir / "risk.ply"
     meta: dict = {}
@@ -261,7 +294,8 @@ def write_report(workdir: str | os.PathLike[str], out: str | os.PathLike[str] | 
              f"<style>{STYLE}</style></head><body>"]  # fmt: skip
     total_mass = sum(r["mass_kg"] for r in rows)
     parts.append("<h1>Wind-borne debris on the jobsite</h1>")
-    parts.append(f"<p class='sub'>{len(rows)} loose objects found, {total_mass:,.0f} kg in all. "
+    not_ranked = f" ({len(unclassified)} more fit no debris class: listed apart)" if unclassified else ""
+    parts.append(f"<p class='sub'>{len(rows)} loose objects found, {total_mass:,.0f} kg in all{not_ranked}. "
                  f"Risk model: {html.escape(str(meta.get('risk_model', 'paper')))}.</p>")  # fmt: skip
     if ranked:
         first = ranked[0]
@@ -313,6 +347,8 @@ def write_report(workdir: str | os.PathLike[str], out: str | os.PathLike[str] | 
             + "".join(f"<td>{_energy_text(float(r[k]))}</td>" for k in keys) + "</tr>"
         )
     parts.append("</tbody></table>")
+    if unclassified:
+        parts.append(_unclassified_section(unclassified, classes, geo))
 
     parts.append("<h2>Totals per class</h2><table><tr><th class='l'>class</th><th>objects</th><th>volume m&sup3;</th>"
                  "<th>mass kg</th></tr>")  # fmt: skip

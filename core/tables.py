@@ -21,6 +21,11 @@ FIXED_CLASS_NAMES = {
     5: "metal_pipe",
 }
 SHAPES = ("compact", "sheet", "rod")
+RANGE_KEYS = ("height_range_m", "length_range_m", "width_range_m")
+_COMMON_KEYS = ("id", "name", "label", "color")
+_DEBRIS_KEYS = ("shape", "bulk_density_kg_m3", "unit_width_m", "unit_height_m", "unit_length_m", "envelope_fill",
+                "force_coefficient", "restraint_factor", "asprs_code", *RANGE_KEYS, "min_aspect",
+                "max_height_over_width", "min_top_fill", "max_top_roughness_m")  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -38,6 +43,14 @@ class DebrisClass:
     force_coefficient: float = 1.0
     restraint_factor: float = 1.0
     asprs_code: int = 1  # LAS classification code (ASPRS: 64-255 are user-definable)
+    # The physical envelope of one object of the class (core/plausibility.py); None: not checked.
+    height_range_m: tuple[float, float] | None = None
+    length_range_m: tuple[float, float] | None = None
+    width_range_m: tuple[float, float] | None = None
+    min_aspect: float | None = None
+    max_height_over_width: float | None = None
+    min_top_fill: float | None = None
+    max_top_roughness_m: float | None = None
 
     @property
     def is_debris(self) -> bool:
@@ -127,9 +140,36 @@ def _number(entry: dict, key: str, where: str, *, positive: bool, default: float
     return float(value)
 
 
+def check_keys(entry: dict, known: tuple[str, ...], where: str) -> None:
+    """Refuse a key the table does not know: a misspelt one would silently leave its default in force."""
+    import difflib
+
+    for key in entry:
+        if key not in known:
+            close = difflib.get_close_matches(str(key), known, n=1)
+            hint = f" (did you mean '{close[0]}'?)" if close else f" (known: {', '.join(known)})"
+            raise InputError(f"{where}: unknown key '{key}'{hint}")
+
+
+def _range(entry: dict, key: str, where: str) -> tuple[float, float] | None:
+    if key not in entry:
+        return None
+    value = entry[key]
+    ok = isinstance(value, list) and len(value) == 2 and all(
+        not isinstance(v, bool) and isinstance(v, int | float) and math.isfinite(v) and v >= 0 for v in value)
+    if not ok or value[0] > value[1]:
+        raise InputError(f"{where}: key '{key}' must be [min, max] in metres with 0 <= min <= max, got {value!r}")
+    return float(value[0]), float(value[1])
+
+
+def _optional_number(entry: dict, key: str, where: str) -> float | None:
+    return _number(entry, key, where, positive=True) if key in entry else None
+
+
 def load_classes(path: str | Path | None = None) -> ClassTable:
     """Read a class table; None gives the built-in one. Every error names the file and the key."""
     data, source = _load_toml(Path(path) if path is not None else None, "classes.toml")
+    check_keys(data, ("class",), source)
     entries = data.get("class")
     if not isinstance(entries, list) or not entries:
         raise InputError(f"{source}: no [[class]] entries")
@@ -140,6 +180,7 @@ def load_classes(path: str | Path | None = None) -> ClassTable:
         if isinstance(class_id, bool) or not isinstance(class_id, int) or not 0 <= class_id <= 255:
             raise InputError(f"{where}: key 'id' must be an integer 0..255, got {class_id!r}")
         where = f"{source}: class id {class_id}"
+        check_keys(entry, _COMMON_KEYS + (_DEBRIS_KEYS if class_id != 0 else ()), where)
         name = entry.get("name")
         if not isinstance(name, str) or not name.isidentifier():
             raise InputError(f"{where}: key 'name' must be an identifier-like string, got {name!r}")
@@ -172,6 +213,12 @@ def load_classes(path: str | Path | None = None) -> ClassTable:
                 raise InputError(f"{where}: key 'asprs_code' must be an integer 0..255 other than 1 and 2 "
                                  f"(unclassified, ground), got {code!r}")  # fmt: skip
             fields["asprs_code"] = code
+            for key in RANGE_KEYS:
+                fields[key] = _range(entry, key, where)
+            fields["min_aspect"] = _optional_number(entry, "min_aspect", where)
+            fields["max_height_over_width"] = _optional_number(entry, "max_height_over_width", where)
+            fields["min_top_fill"] = _optional_number(entry, "min_top_fill", where)
+            fields["max_top_roughness_m"] = _optional_number(entry, "max_top_roughness_m", where)
         classes.append(DebrisClass(**fields))
     ids = [c.id for c in classes]
     if len(set(ids)) != len(ids):
@@ -184,12 +231,14 @@ def load_classes(path: str | Path | None = None) -> ClassTable:
 def load_categories(path: str | Path | None = None) -> tuple[Category, ...]:
     """Read the Saffir-Simpson table; None gives the built-in one (NHC lower bounds in m/s)."""
     data, source = _load_toml(Path(path) if path is not None else None, "saffir_simpson.toml")
+    check_keys(data, ("category",), source)
     entries = data.get("category")
     if not isinstance(entries, list) or not entries:
         raise InputError(f"{source}: no [[category]] entries")
     categories = []
     for index, entry in enumerate(entries):
         where = f"{source}: [[category]] #{index + 1}"
+        check_keys(entry, ("number", "lower_mps", "mph", "knots"), where)
         number = entry.get("number")
         if isinstance(number, bool) or not isinstance(number, int):
             raise InputError(f"{where}: key 'number' must be an integer, got {number!r}")
