@@ -100,19 +100,40 @@ def thin(cloud: PointCloud, max_points: int) -> tuple[PointCloud, float | None]:
         return cloud, None
     xyz = cloud.xyz
     xyz -= xyz.min(axis=0)
-    # A drone cloud is a surface seen from above: its occupied cubes number about area / side^2.
+    # A drone cloud is a surface seen from above: its occupied cubes number about area / side^2. Walls,
+    # piles and the surface's own noise add cubes, so the side is searched for: the finest grid within
+    # the budget, to 20 % of it (each try is a sort of the whole cloud: 20 s for 39.5 M points).
     side = estimate_spacing(xyz) * math.sqrt(n / max_points)
+    over = under = None  # sides known to give more, and at most, max_points cubes
+    best: tuple[float, np.ndarray] | None = None
     for _ in range(12):
-        ijk = np.floor(xyz / side).astype(np.int64)
-        dims = ijk.max(axis=0) + 1
-        _, keep = np.unique((ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2], return_index=True)
-        if len(keep) <= max_points:
-            break
-        side *= math.sqrt(len(keep) / max_points) * 1.01  # walls and piles hold more cubes than the plan
-    else:  # not reached on any cloud seen; the budget still holds
-        keep = np.random.default_rng(0).choice(keep, max_points, replace=False)
+        _, keep = np.unique(_cube_keys(xyz, side), return_index=True)
+        if len(keep) > max_points:
+            over = side
+        else:
+            under, best = side, (side, keep)
+            if len(keep) >= 0.8 * max_points:
+                break
+        if over is not None and under is not None:
+            side = math.sqrt(over * under)
+        else:
+            side *= math.sqrt(len(keep) / max_points) * (1.02 if under is None else 0.98)
+    if best is None:  # not reached on any cloud seen; the budget still holds
+        best = (side, np.random.default_rng(0).choice(keep, max_points, replace=False))
+    side, keep = best
     keep.sort()  # in file order
     return PointCloud(cloud.points[keep], cloud.geo, dict(cloud.meta)), float(side)
+
+
+def _cube_keys(xyz: np.ndarray, side: float) -> np.ndarray:
+    """One integer per cube of side `side` (xyz from 0 up), built a column at a time: an (N, 3) index
+    array would be a gigabyte more on a 40 M point cloud."""
+    key = np.zeros(len(xyz), dtype=np.int64)
+    for axis in range(3):
+        column = np.floor(xyz[:, axis] / side).astype(np.int64)
+        key *= int(column.max()) + 1
+        key += column
+    return key
 
 
 def estimate_spacing(xyz: np.ndarray) -> float:
