@@ -27,7 +27,9 @@ import numpy as np
 
 from .georef import Similarity
 
-NADIR_CONE_DEG = 15.0  # photos within this of the cluster's mean direction belong to it
+NADIR_CONE_DEG = 20.0  # photos within this of the group's mean direction belong to it: a camera pitched forward
+# by up to 10 degrees on lines flown both ways is one group (and its mean is the vertical); oblique passes
+# (25 degrees or more) are not
 HUBER_K = 2.0  # in noise sigmas (per axis): beyond, a residual counts linearly (2D norm: 86 % are within)
 REJECT_K = 5.0  # in noise sigmas: beyond, a fix counts not at all (a 2D norm is beyond it once in 270,000)
 RAYLEIGH_MEDIAN = math.sqrt(2.0 * math.log(2.0))  # median of a 2D residual's norm, in per-axis sigmas

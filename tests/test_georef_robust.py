@@ -130,6 +130,20 @@ def test_scale_sigma_is_a_one_sigma():
     assert 0.55 < np.mean(np.array(z) < 1) < 0.82, z  # 68 % for a true one sigma
 
 
+def test_a_camera_pitched_forward_on_lines_flown_both_ways_still_gives_the_vertical():
+    layout, _ = _addon()
+    spec = load_spec(SCENES / "gps_drift.toml")
+    shots = layout.build_site(spec).shots
+    centres = np.array([s.center for s in shots])
+    p = math.radians(8.0)  # about the image's x axis: the view leans the way the drone flies, as it flies
+    pitch = np.array([[1.0, 0.0, 0.0], [0.0, math.cos(p), -math.sin(p)], [0.0, math.sin(p), math.cos(p)]])
+    dirs = np.array([(pitch @ s.R).T @ [0.0, 0.0, 1.0] for s in shots])
+    lean = np.degrees(np.arccos(-dirs[:, 2]))
+    assert np.median(lean) > 6  # every photo 8 degrees (and the jitter) off the vertical
+    fit, residual = _fit(centres, dirs, centres)
+    assert fit.level.nadir_photos == 75 and _tilt_deg(residual) < 1.0
+
+
 def test_bad_fixes_are_left_out_and_heights_may_be_missing():
     spec = load_spec(SCENES / "gps_drift.toml")
     centres, dirs, err = _flight(spec)
