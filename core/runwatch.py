@@ -177,6 +177,9 @@ class LineProgress:
     def encoding(self) -> str:
         return getattr(self.stream, "encoding", "utf-8")
 
+    def __getattr__(self, name: str) -> object:  # buffer, errors, ...: the stream's own
+        return getattr(self.stream, name)
+
     def write(self, text: str) -> int:
         self._buffer += _ESCAPE.sub("", text)
         # A redraw ends with the next "\r"; a plain line ends with "\n".

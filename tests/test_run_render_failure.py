@@ -175,6 +175,9 @@ def test_progress_to_a_log_is_a_line_every_few_percent():
     assert all(5 <= b - a <= 6 for a, b in zip(first, first[1:], strict=False))
     second = [line for line in lines[lines.index("a warning of the stage") + 1 :] if line.startswith("stereo")]
     assert second[0].startswith("stereo:   0%") and second[-1].startswith("stereo: 100%") and len(second) == 11
+    # What else code asks of stderr (its bytes buffer, its error handling) is the stream's own.
+    text_stream = io.TextIOWrapper(io.BytesIO(), encoding="utf-8")
+    assert LineProgress(text_stream).buffer is text_stream.buffer and LineProgress(text_stream).isatty()
 
 
 def test_stacked_bars_each_give_their_own_lines_once():
