@@ -195,6 +195,19 @@ def _peak_mib() -> float:
     return max(own, children) / 1024
 
 
+def _run_process(command: list[str]) -> tuple[int, str]:
+    """Run a stage's process, its stderr passed on as it comes; returns its exit code (negative: the signal
+    that ended it) and the last line it wrote to stderr, which says why it stopped where it says anything."""
+    last = ""
+    with subprocess.Popen(command, stderr=subprocess.PIPE, text=True, errors="replace") as process:
+        for line in process.stderr or ():
+            sys.stderr.write(line)
+            last = line.strip() or last
+        code = process.wait()
+    sys.stderr.flush()
+    return code, last
+
+
 def _duration(seconds: float) -> str:
     return f"{seconds:.1f} s" if seconds < 120 else f"{int(seconds // 60)} min {int(seconds % 60):02d} s"
 
@@ -414,9 +427,10 @@ def _run(args: argparse.Namespace, images: list[Path]) -> int:
             done.pop(later, None)
         print(f"[{number}/{len(stages)}] {name}", flush=True)
         began = time.perf_counter()
+        last_error = ""
         with MemoryWatch() as watch:
             if command[0] == sys.executable:
-                code = subprocess.run(command, check=False).returncode
+                code, last_error = _run_process(command)
             else:
                 code = stage_main(command)
         if isinstance(sys.stderr, LineProgress):
@@ -427,7 +441,8 @@ def _run(args: argparse.Namespace, images: list[Path]) -> int:
         if code != 0 and name == "render":
             # The renders are a view of the results, not a result: export and report go on without
             # them and say why; a rerun tries the render again.
-            state["renders_missing"] = f"the render stage failed: {describe_exit(code, watch)}"
+            said = f" ({last_error})" if code > 0 and last_error else ""  # the script's own one-line error
+            state["renders_missing"] = f"the render stage failed: {describe_exit(code, watch)}{said}"
             print(f"debris-twin run: warning: {state['renders_missing']}; going on to export and report without "
                   "renders", file=sys.stderr, flush=True)  # fmt: skip
             timings[name] = round(time.perf_counter() - began, 2)

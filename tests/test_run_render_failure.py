@@ -13,7 +13,6 @@ import signal
 import subprocess
 import sys
 from pathlib import Path
-from types import SimpleNamespace
 
 import pytest
 
@@ -45,15 +44,14 @@ def _run_with(tmp_path, monkeypatch, render):
             return 0
         return real_main(argv)
 
-    def fake_run(command, check):
+    def fake_process(command):
         assert Path(command[1]).name == "render_heatmaps.py"
         calls.append("render")
         return render(command)
 
     monkeypatch.setattr(cli, "main", stage)
     monkeypatch.setattr(cli_run, "_code_digest", lambda: "this version")  # the rerun is of the same code
-    # Only cli_run's view of subprocess: the real stages (numpy among them) use the real one.
-    monkeypatch.setattr(cli_run, "subprocess", SimpleNamespace(run=fake_run))
+    monkeypatch.setattr(cli_run, "_run_process", fake_process)
     args = cli.build_parser().parse_args(["run", str(DEMO / "images"), "-o", str(work), "--truth-labels",
                                           str(DEMO / "truth" / "labels")])  # fmt: skip
     return work, calls, args
@@ -64,8 +62,9 @@ KILLED = [sys.executable, "-c", "import os, signal; os.kill(os.getpid(), signal.
 
 @pytest.mark.skipif(not hasattr(signal, "SIGKILL"), reason="no SIGKILL here")
 def test_a_killed_render_still_gives_export_and_report_which_say_why(tmp_path, monkeypatch, capsys):
-    original = subprocess.run
-    work, calls, args = _run_with(tmp_path, monkeypatch, lambda command: original(KILLED, check=False))
+    from debris_twin.cli_run import _run_process
+
+    work, calls, args = _run_with(tmp_path, monkeypatch, lambda command: _run_process(KILLED))
     (work / "renders").mkdir(parents=True)
     (work / "renders" / "oblique_class.png").write_bytes(PNG)  # from an earlier run: not to be shown
     assert args.func(args) == 0
@@ -92,10 +91,10 @@ def test_a_killed_render_still_gives_export_and_report_which_say_why(tmp_path, m
         out = Path(command[command.index("-o") + 1])
         out.mkdir(exist_ok=True)
         (out / "oblique_class.png").write_bytes(PNG)
-        return subprocess.CompletedProcess(command, 0)
+        return 0, ""
 
-    rendered = SimpleNamespace(run=lambda command, check: calls.append("render") or renders(command))
-    monkeypatch.setattr(sys.modules["debris_twin.cli_run"], "subprocess", rendered)
+    monkeypatch.setattr(sys.modules["debris_twin.cli_run"], "_run_process",
+                        lambda command: calls.append("render") or renders(command))  # fmt: skip
     calls.clear()
     assert args.func(args) == 0
     assert calls == ["render", "export", "report"]
@@ -104,10 +103,25 @@ def test_a_killed_render_still_gives_export_and_report_which_say_why(tmp_path, m
     assert "renders_missing" not in json.loads((work / "run.json").read_text())
 
 
+def test_a_render_that_stops_on_an_error_gives_its_own_words(tmp_path, monkeypatch, capsys):
+    from debris_twin.cli_run import _run_process
+
+    failing = [sys.executable, "-c", "import sys; print('Fra:1 rendering', flush=True); "
+               "print('render_heatmaps: error: risk.ply: no per-point ke_cat1', file=sys.stderr); sys.exit(2)"]
+    work, calls, args = _run_with(tmp_path, monkeypatch, lambda command: _run_process(failing))
+    assert args.func(args) == 0
+    err = capsys.readouterr().err
+    assert "render_heatmaps: error: risk.ply: no per-point ke_cat1\n" in err  # passed on as it came
+    state = json.loads((work / "run.json").read_text())
+    assert state["renders_missing"] == ("the render stage failed: it stopped with exit code 2 (render_heatmaps: "
+                                        "error: risk.ply: no per-point ke_cat1)")  # fmt: skip
+    assert "no per-point ke_cat1" in (work / "report.html").read_text()
+
+
 def test_a_failing_stage_other_than_the_render_still_stops_the_run(tmp_path, monkeypatch):
     from debris_twin.errors import DebrisTwinError
 
-    work, calls, args = _run_with(tmp_path, monkeypatch, lambda command: subprocess.CompletedProcess(command, 0))
+    work, calls, args = _run_with(tmp_path, monkeypatch, lambda command: (0, ""))
     monkeypatch.setattr("debris_twin.cli_measure.run", lambda a: 4)
     with pytest.raises(DebrisTwinError, match=r"stage measure failed: it stopped with exit code 4; fix it and rerun"):
         args.func(args)
@@ -210,7 +224,7 @@ def test_stacked_bars_each_give_their_own_lines_once():
 
 
 def test_run_says_each_stage_and_its_time_and_draws_bars_when_logged(tmp_path, monkeypatch, capsys):
-    work, calls, args = _run_with(tmp_path, monkeypatch, lambda command: subprocess.CompletedProcess(command, 0))
+    work, calls, args = _run_with(tmp_path, monkeypatch, lambda command: (0, ""))
     args.render = False
     assert args.func(args) == 0
     captured = capsys.readouterr()
