@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .debris_table import read_table
+from .debris_table import read_table_for
 from .errors import InputError
 from .export import write_geojson, write_las
 from .plyio import read_ply
@@ -45,10 +45,10 @@ def run_export(args: argparse.Namespace) -> int:
     if not source.is_file():
         raise InputError(f"{args.outdir}: no risk.ply or measured.ply (run `debris-twin measure` first)")
     cloud = read_ply(source)
+    rows = read_table_for(args.outdir / "debris.csv", cloud.meta, source)  # before anything is written
     las_path = args.las or args.outdir / "site.laz"
     summary = write_las(las_path, cloud, classes, str(source))
-    n = write_geojson(args.geojson or args.outdir / "objects.geojson", read_table(args.outdir / "debris.csv"), cloud,
-                      str(source))  # fmt: skip
+    n = write_geojson(args.geojson or args.outdir / "objects.geojson", rows, cloud, str(source))
     print(f"wrote {las_path} ({summary['points']:,} points, EPSG:{summary['epsg']}) and "
           f"{args.geojson or args.outdir / 'objects.geojson'} ({n} objects)")  # fmt: skip
     if missing := renders_missing(args.outdir):

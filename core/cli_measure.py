@@ -10,7 +10,7 @@ from typing import TextIO
 
 import numpy as np
 
-from .debris_table import MEASURE_COLUMNS, UNCLASSIFIED, write_table
+from .debris_table import MEASURE_COLUMNS, MEASURE_DIGEST, UNCLASSIFIED, table_digest, write_table
 from .measure import MeasureParams, MeasureResult, measure_cloud
 from .plyio import PointCloud, read_ply, write_ply
 from .tables import load_classes
@@ -49,6 +49,8 @@ def measured_cloud(cloud: PointCloud, result: MeasureResult) -> PointCloud:
     out = cloud.with_fields(instance=result.instance, volume=result.volume)
     out.meta = {
         "stage": "measure",
+        # debris.csv is written after this cloud: a reader can tell it belongs (core/debris_table.py)
+        MEASURE_DIGEST: table_digest(MEASURE_COLUMNS, table_rows(result)),
         **result.summary(),
         "objects": [
             {k: v for k, v in asdict(o).items() if k in OBJECT_EXTRAS} for o in result.objects
@@ -93,11 +95,13 @@ def run(args: argparse.Namespace) -> int:
     result = measure_cloud(cloud, classes, params, where=str(args.cloud), progress=True)
     # Everything is computed before anything is written: a bad input leaves OUTDIR as it was.
     outdir: Path = args.outdir
-    write_ply(outdir / "measured.ply", measured_cloud(cloud, result))
-    write_table(outdir / "debris.csv", list(MEASURE_COLUMNS), table_rows(result))
+    # What risk made of the previous table goes first: an interruption then leaves measure's old pair,
+    # or its new cloud before its new table, which readers refuse as not belonging together.
     for pattern in STALE_AFTER_MEASURE:
         for stale in outdir.glob(pattern):
             stale.unlink()
+    write_ply(outdir / "measured.ply", measured_cloud(cloud, result))
+    write_table(outdir / "debris.csv", list(MEASURE_COLUMNS), table_rows(result))
     for warning in result.warnings:
         print(f"debris-twin measure: warning: {warning}", file=sys.stderr)
     n_debris = int(np.count_nonzero(result.instance > 0))

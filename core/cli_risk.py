@@ -7,7 +7,15 @@ from pathlib import Path
 
 import numpy as np
 
-from .debris_table import MEASURE_COLUMNS, is_unclassified, read_table, write_table
+from .debris_table import (
+    MEASURE_COLUMNS,
+    RISK_DIGEST,
+    check_table_for,
+    is_unclassified,
+    read_table,
+    table_digest,
+    write_table,
+)
 from .errors import InputError
 from .heatmap import render_heatmap, shared_range, site_backdrop
 from .plyio import read_ply, write_ply
@@ -54,6 +62,7 @@ def run(args: argparse.Namespace) -> int:
     cloud = read_ply(measured_path)
     if not cloud.has("instance"):
         raise InputError(f"{measured_path}: no 'instance' property (run `debris-twin measure` first)")
+    check_table_for(rows, cloud.meta, measured_path)
     extras = {o["id"]: o for o in cloud.meta.get("objects", [])}
     by_name = {c.name: c for c in classes.classes}
 
@@ -93,7 +102,14 @@ def run(args: argparse.Namespace) -> int:
                        "wind": {case.key: case.speed_mps for case in cases},
                        "flight_distance_m": args.flight_distance}  # fmt: skip
     columns = list(MEASURE_COLUMNS) + [f"{case.key}_J" for case in cases] + ["flies_from_cat", "u_flight_mps"]
+    risk_cloud.meta[RISK_DIGEST] = table_digest(columns, out_rows)  # the table follows this cloud
+    # Heatmaps of another wind or an earlier table would show in the report as this run's.
+    for stale in (*outdir.glob("heatmap_cat*.png"), *outdir.glob("heatmap_ke.png")):
+        stale.unlink()
 
+    write_ply(outdir / "risk.ply", risk_cloud)
+    write_table(outdir / "debris.csv", columns, out_rows)
+    # The heatmaps come last: an interruption leaves the new pair without them, never old ones beside it.
     if not args.no_heatmaps:
         xyz = cloud.xyz
         rgb = None
@@ -106,8 +122,6 @@ def run(args: argparse.Namespace) -> int:
             name = f"heatmap_{case.key[3:]}.png" if case.key != "ke" else "heatmap_ke.png"
             render_heatmap(outdir / name, xyz, rgb, per_point[case.key], value_range,
                            f"{case.label}, {args.model} model", labels, backdrop)  # fmt: skip
-    write_ply(outdir / "risk.ply", risk_cloud)
-    write_table(outdir / "debris.csv", columns, out_rows)
 
     key = cases[len(cases) // 2].key
     ranked = sorted((r for r in out_rows if not is_unclassified(r)), key=lambda r: -r[f"{key}_J"])

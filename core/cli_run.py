@@ -290,6 +290,11 @@ def _imported(work: Path) -> dict | None:
 
 def run(args: argparse.Namespace) -> int:
     images = list_images(args.images)  # a folder without photos is refused before the work folder is made
+    if args.wind is not None:
+        from .risk import wind_cases
+        from .tables import load_categories
+
+        wind_cases(args.wind, load_categories())  # refused now, not after hours of reconstruction
     args.workdir.mkdir(parents=True, exist_ok=True)
     lock = _lock_workdir(args.workdir)
     stderr = sys.stderr

@@ -22,7 +22,7 @@ import numpy as np
 
 from .atomic import atomic_write
 from .cameras import read_model
-from .debris_table import is_unclassified, read_table
+from .debris_table import is_unclassified, read_table_for
 from .errors import InputError
 from .georef import LocalFrame, ransac_similarity, umeyama
 from .plyio import GeoOrigin, read_ply
@@ -115,14 +115,14 @@ def evaluate(workdir: str | os.PathLike[str], sitedir: str | os.PathLike[str], c
     _check_rendered(sitedir)
     truth = json.loads(truth_path.read_text())
     site_geo = GeoOrigin(**truth["geo_origin"])
-    all_rows = read_table(workdir / "debris.csv")
+    run_path = workdir / "risk.ply" if (workdir / "risk.ply").is_file() else workdir / "measured.ply"
+    measured = read_ply(run_path)
+    all_rows = read_table_for(workdir / "debris.csv", measured.meta, run_path)
     # An unclassified object is not claimed as debris (core/plausibility.py): it is neither a find nor
     # a false object, and a true object that only such an object covers is missed.
     rows = [r for r in all_rows if not is_unclassified(r)]
     unclassified = [r["id"] for r in all_rows if is_unclassified(r)]
     # risk.ply is measured.ply with the energies added: the same georeference, and the risk options.
-    run_path = workdir / "risk.ply" if (workdir / "risk.ply").is_file() else workdir / "measured.ply"
-    measured = read_ply(run_path)
     run_xyz = np.array([[r["x"], r["y"], r["z"]] for r in rows]).reshape(-1, 3)
     run_site = _to_site(run_xyz, measured.geo, site_geo, str(run_path)) if len(rows) else run_xyz
     true_objects = [o for o in truth["objects"] if o["is_debris"]]

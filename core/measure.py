@@ -70,7 +70,7 @@ import numpy as np
 from .errors import InputError
 from .ground import Plane, fit_height_plane_robust, fit_plane_ransac
 from .plausibility import Measured, assess, per_object_evidence
-from .plyio import PointCloud
+from .plyio import PointCloud, check_coordinate_precision
 from .tables import ClassTable
 
 SUBSAMPLES = 3  # per cell side, for the share of an outline cell inside an object
@@ -168,7 +168,7 @@ class MeasureResult:
         }
 
 
-def validate_labelled(cloud: PointCloud, classes: ClassTable, where: str) -> None:
+def validate_labelled(cloud: PointCloud, classes: ClassTable, where: str, grid_size: float | None = None) -> None:
     """Raise a one-line InputError for anything that would make the measurement meaningless."""
     if len(cloud) == 0:
         raise InputError(f"{where}: the cloud has no points")
@@ -194,6 +194,22 @@ def validate_labelled(cloud: PointCloud, classes: ClassTable, where: str) -> Non
         raise InputError(f"{where}: class ids {unknown} are not in the class table ({classes.source})")
     if not (cls == 0).any():
         raise InputError(f"{where}: no ground: no points of class 0 (background) to register the ground on")
+    if grid_size is not None:
+        check_coordinate_precision(cloud, grid_size, where)
+        coarsest = coarsest_grid(classes)
+        if coarsest is not None and grid_size > coarsest:
+            # A cell wider than the thinnest object holds it and its ground together: it measures as a
+            # fraction of a cell or not at all (a 10 m grid finds nothing on a site of pipes and stacks).
+            raise InputError(f"{where}: --grid-size {grid_size:g} m is coarser than the smallest section the class "
+                             f"table describes ({coarsest:g} m), which it could not measure; use {coarsest:g} m or "
+                             f"less (default {MeasureParams.grid_size:g})")  # fmt: skip
+
+
+def coarsest_grid(classes: ClassTable) -> float | None:
+    """The coarsest grid that still spans the thinnest unit of the table's debris classes (m)."""
+    sections = [min(c.unit_width_m, c.unit_height_m) for c in classes.debris
+                if c.unit_width_m > 0 and c.unit_height_m > 0 and c.shape != "sheet"]  # fmt: skip
+    return min(sections) if sections else None
 
 
 def surface_noise(cell: np.ndarray, z: np.ndarray, min_points: int = 4) -> float:
@@ -696,7 +712,7 @@ def measure_cloud(
     from tqdm import tqdm
 
     params = params or MeasureParams()
-    validate_labelled(cloud, classes, where)
+    validate_labelled(cloud, classes, where, params.grid_size)
     scale = cloud_scale_sigma(cloud, params, where)
     gs = params.grid_size
     xyz = cloud.xyz

@@ -101,6 +101,31 @@ class PointCloud:
         return PointCloud(with_fields(self.points, **arrays), self.geo, dict(self.meta))
 
 
+MAX_COORDINATE_M = 1e9  # no site is further than this from its origin: beyond, the file's units or origin are wrong
+
+
+def check_coordinate_precision(cloud: PointCloud, resolution_m: float, where: str) -> None:
+    """Refuse coordinates whose stored type cannot resolve `resolution_m` where they lie (float32 at UTM
+    size steps by 0.25-0.5 m) or that no site can have: measured as they are, they give a silent wrong
+    answer (objects merged, heights in steps, a tilted ground)."""
+    for axis in ("x", "y", "z"):
+        values = np.asarray(cloud.points[axis])
+        if len(values) == 0 or not np.issubdtype(values.dtype, np.floating):
+            continue
+        reach = float(np.nanmax(np.abs(values)))
+        if not np.isfinite(reach):
+            continue  # non-finite coordinates are their own error, named by the caller
+        if reach > MAX_COORDINATE_M:
+            raise InputError(f"{where}: {axis} reaches {reach:.3g} m, beyond any site ({MAX_COORDINATE_M:.0e} m "
+                             "from its origin): the coordinates' units or origin are wrong")  # fmt: skip
+        step = float(np.spacing(values.dtype.type(reach)))
+        if step > resolution_m / 4:
+            raise InputError(f"{where}: {axis} is stored as {values.dtype.name} and reaches {reach:,.0f} m, where "
+                             f"that type steps by {step:g} m, too coarse for a {resolution_m:g} m grid; store x, y, "
+                             "z as double (float64), or shift them to a local origin (and give it in the "
+                             f"{GEO_TAG} comment)")  # fmt: skip
+
+
 def make_points(xyz: np.ndarray, **fields: np.ndarray) -> np.ndarray:
     """A structured point array with float64 x, y, z and any further per-point fields."""
     xyz = np.asarray(xyz, dtype=np.float64)
@@ -200,6 +225,8 @@ def read_ply(path: str | os.PathLike[str]) -> PointCloud:
     from plyfile import PlyData
 
     path = Path(path)
+    if path.is_dir():
+        raise InputError(f"{path}: is a folder, not a PLY file")
     if not path.is_file():
         raise InputError(f"{path}: no such file")
     _check_header(path)

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import atomic_write
-from .debris_table import is_unclassified, read_table
+from .debris_table import is_unclassified, read_table, read_table_for
 from .errors import InputError
 from .georef import LocalFrame, ground_sample
 from .measure import may_extend_beyond_cloud
@@ -270,19 +270,19 @@ def write_report(workdir: str | os.PathLike[str], out: str | os.PathLike[str] | 
     out = Path(out) if out is not None else workdir / "report.html"
     classes = classes or load_classes()
     categories = load_categories()
-    all_rows = read_table(workdir / "debris.csv")
-    # Objects that fit no class are listed apart and never ranked (core/plausibility.py).
-    unclassified = [r for r in all_rows if is_unclassified(r)]
-    rows = [r for r in all_rows if not is_unclassified(r)]
-    keys = [f"ke_cat{c.number}_J" for c in categories if all_rows and f"ke_cat{c.number}_J" in all_rows[0]]
-    if all_rows and not keys:
-        raise InputError(f"{workdir / 'debris.csv'}: no per-category energies (run `debris-twin risk` first)")
     risk_path = workdir / "risk.ply"
     meta: dict = {}
     geo = None
     if risk_path.is_file():
         risk = read_ply(risk_path)
         meta, geo = risk.meta, risk.geo
+    all_rows = read_table_for(workdir / "debris.csv", meta, risk_path) if meta else read_table(workdir / "debris.csv")
+    # Objects that fit no class are listed apart and never ranked (core/plausibility.py).
+    unclassified = [r for r in all_rows if is_unclassified(r)]
+    rows = [r for r in all_rows if not is_unclassified(r)]
+    keys = [f"ke_cat{c.number}_J" for c in categories if all_rows and f"ke_cat{c.number}_J" in all_rows[0]]
+    if all_rows and not keys:
+        raise InputError(f"{workdir / 'debris.csv'}: no per-category energies (run `debris-twin risk` first)")
     run_info = json.loads((workdir / "run.json").read_text()) if (workdir / "run.json").is_file() else {}
     design = keys[len(keys) // 2] if keys else None  # category 3: the first "major hurricane"
 
