@@ -2,13 +2,13 @@
 
 The cloud is for measuring on a grid (`measure --grid-size`, 5 cm by default), so the dense images
 are sized for that grid, not for the finest the photos allow: their ground sample aims at
-1/POINTS_PER_CELL_SIDE of the grid's side. Two dense pixels per side of a cell give 4 or more points
-per cell (the fusion's points lie somewhat closer than its pixels: issue #26's 4000 x 3000 survey
-came out at about 2 cm between points on the 5 cm grid), which is what the envelope needs to find
-the cells along an object's edge. Coarser was measured to cost volume: on the case study, dense images at 1120 px
-instead of the aim's 1480 lost the stacks' edge cells (-9 to -20 %; README, `run`). Photos coarser
-than the aim are used at their full size, and then measure warns where the grid is too fine for the
-points. `--dense-size` overrides the rule.
+1/POINTS_PER_CELL_SIDE of the grid's side. Two dense pixels per side of a cell give up to 4 points
+per cell, fewer where the stereo leaves pixels out: on the demo (photos at 3.04 cm, used whole) the
+fused points lie 3.5 cm apart (median nearest neighbour), 2 per cell. The envelope needs points in
+the cells along an object's edge, and coarser was measured to cost volume: on the case study, dense
+images at 1120 px instead of the aim's 1480 lost the stacks' edge cells (-9 to -20 %; README, `run`).
+Photos coarser than the aim are used at their full size, and measure warns where the grid is then
+too fine for the points. `--dense-size` overrides the rule.
 """
 
 from __future__ import annotations
