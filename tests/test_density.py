@@ -7,8 +7,8 @@ from debris_twin.reconstruct import ReconstructOptions, choose_dense_size
 
 
 @pytest.mark.parametrize(("per_pixel", "photos", "size", "dense_cm", "words"), [
-    # Issue #26's 4000 x 3000 photos at 1 cm: 2.5 cm, two dense pixels per side of a 5 cm cell, not 1 cm
-    # (which would be 6.25 times the points).
+    # 4000 x 3000 photos (issue #26's size) flown at 1 cm: 2.5 cm, two dense pixels per side of a 5 cm
+    # cell, not 1 cm (which would be 6.25 times the points).
     (0.01, 4000, 1600, 2.5, "1600 of the photos' 4000 px: a ground sample of 2.50 cm, 2 per side of the 5 cm "
                             "measuring grid; the photos' 1.00 cm would give 6.2 times the points"),
     # The case study's 1600 px photos at 2.3 cm: 1480 px, which measured better than 1120 (README, `run`).
