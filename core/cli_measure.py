@@ -17,7 +17,8 @@ from .tables import load_classes
 
 # Per-object facts risk needs beyond debris.csv: a rod's length, and volume and mass unrounded.
 OBJECT_EXTRAS = ("id", "class_id", "volume_m3", "mass_kg", "length_m", "width_m", "base", "filled_share",
-                 "unsurveyed_share", "unclassified_reason", "mean_confidence", "mean_views", "top_roughness_m")
+                 "unsurveyed_share", "unclassified_reason", "mean_confidence", "mean_views", "top_roughness_m",
+                 "top_height_m")
 STALE_AFTER_MEASURE = ("risk.ply", "heatmap_cat*.png", "heatmap_ke.png")
 
 

@@ -12,6 +12,8 @@ from collections import Counter
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import numpy as np
+
 from .errors import InputError
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff")
@@ -129,6 +131,20 @@ def _capture_time(sub: object) -> str | None:
         return None
     fraction = _clean(sub.get(37521))  # type: ignore[attr-defined]  (SubSecTimeOriginal)
     return f"{stamp}.{fraction}" if fraction.isdigit() else stamp
+
+
+def decode_rgb(path: Path) -> np.ndarray:
+    """A photo's pixels as stored (no turn by its EXIF orientation: COLMAP's cameras are in the stored
+    grid), decoded in full, as uint8 H x W x 3. The one reader of photos: a truncated or corrupt file
+    raises ValueError here, as it does in read_image_info, instead of reading as grey."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as im:
+            im.load()
+            return np.asarray(im.convert("RGB"))
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
+        raise ValueError(f"not a readable image ({exc})") from None
 
 
 def read_image_info(path: Path, name: str) -> ImageInfo:

@@ -58,6 +58,15 @@ def find_model_dir(path: Path) -> Path:
 
 
 def _read_cloud(path: Path, epsg: int | None) -> PointCloud:
+    cloud = _read_any_cloud(path, epsg)
+    bad = ~np.isfinite(cloud.xyz).all(axis=1)
+    if bad.any():
+        raise InputError(f"{path}: {int(bad.sum())} points have non-finite coordinates (first at index "
+                         f"{int(np.argmax(bad))}); remove them before importing")  # fmt: skip
+    return cloud
+
+
+def _read_any_cloud(path: Path, epsg: int | None) -> PointCloud:
     if path.suffix.lower() in (".las", ".laz"):
         from .lasio import las_to_cloud
 

@@ -74,6 +74,7 @@ from .plyio import PointCloud, check_coordinate_precision
 from .tables import ClassTable
 
 SUBSAMPLES = 3  # per cell side, for the share of an outline cell inside an object
+TOP_HEIGHT_PERCENTILE = 90  # of an object's cell heights: its height for the plausibility check
 # One sigma of the outline's position in debris-point spacings: scripts/calibrate_uncertainty.py on the
 # four chain-calibration sites (seeds 7001-7004, the shipped network at 1280 px); figures in the README.
 OUTLINE_SIGMA_SPACINGS = 1.46
@@ -137,6 +138,7 @@ class DebrisObject:
     mean_confidence: float | None = None  # of its points' labels (None: the cloud has no confidence)
     mean_views: float | None = None  # photos that see each of its points, on average
     top_roughness_m: float | None = None  # spread of its top about a plane, inside its outline
+    top_height_m: float | None = None  # TOP_HEIGHT_PERCENTILE of its cells' heights
 
     @property
     def is_unclassified(self) -> bool:
@@ -678,6 +680,9 @@ def _measure_component(
         "volume_err": math.sqrt(s_edge**2 + (area * s_base) ** 2 + s_top**2 + s_fill**2 + s_scale**2),
         "area": area,
         "height": float(heights.max()),
+        # The plausibility check's height: a few stray points over a sparse cloud's object make its
+        # highest cell (the tiny test site's 6 in pipe: 0.78 m), not its top.
+        "top_height": float(np.percentile(heights, TOP_HEIGHT_PERCENTILE)),
         "base": base_kind,
         "filled_share": float(weights[filled_flat].sum() / max(weights.sum(), 1e-12)),
         "unsurveyed_share": open_share,
@@ -830,7 +835,8 @@ def check_plausibility(result: MeasureResult, cloud: PointCloud, classes: ClassT
         if confidence is not None and views is not None:
             obj.mean_confidence, obj.mean_views = float(confidence[obj.id]), float(views[obj.id])
         obj.unclassified_reason = assess(
-            Measured(obj.class_name, obj.height_m, obj.length_m, obj.width_m,
+            Measured(obj.class_name, obj.top_height_m if obj.top_height_m is not None else obj.height_m,
+                     obj.length_m, obj.width_m,
                      may_extend_beyond_cloud(obj.unsurveyed_share), obj.mean_confidence, obj.mean_views,
                      obj.volume_m3 / obj.footprint_m2 if obj.footprint_m2 > 0 else None, obj.volume_m3,
                      obj.volume_err_m3, obj.top_roughness_m), classes)  # fmt: skip
@@ -919,6 +925,7 @@ def _result(
                 width_m=width,
                 unsurveyed_share=rec["unsurveyed_share"],
                 top_roughness_m=rec["top_roughness"],
+                top_height_m=rec["top_height"],
             )
         )
     volume_lut = np.zeros(len(records) + 1, dtype=np.float64)

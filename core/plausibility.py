@@ -8,10 +8,12 @@ its size, position and the reason, never ranked as a missile of a class it canno
 1. The class's physical envelope (class table: height_range_m, length_range_m, width_range_m,
    min_aspect, max_height_over_width; docs/plausibility.md gives the sources). A measured size
    passes when it is within the range widened by the measuring margin: RELATIVE_MARGIN of the bound
-   plus an absolute allowance (PLAN_MARGIN_M in plan, HEIGHT_MARGIN_M in height). On the demo site
-   the stereo puts a lying 0.114 m pipe at 0.18-0.19 m tall (a top at its highest points over a base
-   at the ground's median), and a 1.18 m toilet at 1.66 m across (depth edges smeared outward):
-   the margins hold those. An object at the edge of the survey (measure's unsurveyed share over its
+   plus an absolute allowance (PLAN_MARGIN_M in plan, HEIGHT_MARGIN_M in height). The height is the
+   90th percentile of the object's cell heights (measure's top_height_m), since a few stray points
+   over a sparse cloud make its highest cell: a 0.168 m pipe of the 16-photo tiny test site has its
+   highest cell at 0.78 m and its 90th percentile at 0.38 m. The stereo still widens and raises
+   things: on the demo a 1.18 m toilet measures 1.66 m across (depth edges smeared outward), and the
+   margins hold that. An object at the edge of the survey (measure's unsurveyed share over its
    bound) may be larger than measured, so the lower bounds of its size are not applied to it.
 2. Evidence across views. `project` fuses one vote per photo that sees a point; a point's
    confidence is the share of those votes its class won. An object whose points' mean confidence is

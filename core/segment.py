@@ -248,12 +248,12 @@ def read_rgb(path: Path) -> np.ndarray | None:
     """The photo's pixels as stored. OpenCV would turn a photo by its EXIF orientation tag; COLMAP's
     cameras are in the stored pixel grid, and a turned mask would label the cloud through the wrong
     pixels (silently, for a square photo)."""
-    import cv2
+    from .images import decode_rgb
 
-    data = cv2.imread(str(path), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
-    if data is None:
+    try:
+        return decode_rgb(path)  # the reader reconstruct uses: a photo it rejects is not labelled here either
+    except ValueError:
         return None
-    return cv2.cvtColor(data, cv2.COLOR_BGR2RGB)
 
 
 def calibrated_network_pixel(model: Segmenter) -> float | None:
@@ -372,13 +372,13 @@ def segment_folder(
         "made_from": made_from,
         "complete": True,
     }
+    if done + reused == 0:  # before the summary: a folder of no photos leaves no record of a finished run
+        raise InputError(f"{images_dir}: none of the {len(images)} images could be read")
     with atomic_write(state_path, "w") as handle:
         json.dump(summary, handle, indent=2)
     if skipped_bad:
         print(f"debris-twin segment: warning: skipped {len(skipped_bad)} unreadable images: "
               f"{', '.join(skipped_bad[:10])}{' ...' if len(skipped_bad) > 10 else ''}", file=sys.stderr)  # fmt: skip
-    if done + reused == 0:
-        raise InputError(f"{images_dir}: none of the {len(images)} images could be read")
     return summary
 
 

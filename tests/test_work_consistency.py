@@ -219,3 +219,43 @@ def test_a_folder_for_a_cloud_or_an_output_is_named_as_such(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and f"{tmp_path / 'o' / 'debris.csv'}: is a folder, not a file to write" in err[0]
     assert ".tmp" not in err[0]
+
+
+def test_segment_reads_photos_by_the_rule_reconstruct_uses(tmp_path, capsys):
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    good = (Path(__file__).resolve().parents[1] / "scenes" / "demo" / "images" / "0001.jpg").read_bytes()
+    (photos / "0001.jpg").write_bytes(good)
+    (photos / "0002.jpg").write_bytes(good[: len(good) // 2])  # a copy cut short
+    assert main(["segment", str(photos), "-o", str(tmp_path / "masks"), "--size", "64"]) == 0
+    summary = json.loads((tmp_path / "masks" / "segment.json").read_text())
+    assert summary["unreadable"] == ["0002.jpg"] and summary["segmented"] == 1
+    assert (tmp_path / "masks" / "0001.png").is_file() and not (tmp_path / "masks" / "0002.png").exists()
+    capsys.readouterr()
+    text = tmp_path / "text"
+    text.mkdir()
+    for name in ("a.jpg", "b.png"):
+        (text / name).write_text("not a photo\n")
+    _fails_in_one_line(capsys, ["segment", str(text), "-o", str(tmp_path / "m2"), "--size", "64"],
+                       "none of the 2 images could be read")  # fmt: skip
+    assert not (tmp_path / "m2" / "segment.json").exists()
+
+
+def test_an_imported_cloud_with_nan_coordinates_is_one_line(tmp_path, capsys):
+    from debris_twin.plyio import PointCloud, make_points
+
+    xyz = np.random.default_rng(0).uniform(-5, 5, (1000, 3))
+    xyz[10, 0] = np.nan
+    write_ply(tmp_path / "nan.ply", PointCloud(make_points(xyz)))
+    model = Path(__file__).resolve().parents[1] / "scenes" / "demo" / "truth" / "cameras"
+    _fails_in_one_line(capsys, ["import-reconstruction", str(model), "--cloud", str(tmp_path / "nan.ply"), "-o",
+                                str(tmp_path / "imp")], "nan.ply: 1 points have non-finite coordinates")  # fmt: skip
+
+
+def test_an_output_that_cannot_be_written_names_the_users_path(tmp_path, capsys):
+    write_ply(tmp_path / "c.ply", _site(10))
+    (tmp_path / "file").write_text("a file where a folder was meant\n")
+    out = tmp_path / "file" / "o"
+    assert main(["measure", str(tmp_path / "c.ply"), "-o", str(out)]) == 3
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(out / "measured.ply") in err[0] and ".tmp" not in err[0], err
