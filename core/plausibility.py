@@ -76,7 +76,8 @@ def _fmt(bounds: tuple[float, float]) -> str:
 def envelope_reasons(obj: Measured, debris: DebrisClass) -> list[str]:
     """Every way the object's size falls outside its class's envelope (empty: it fits)."""
     lower = not obj.may_be_truncated  # in plan: the part beyond the cloud is not measured
-    what = debris.label.lower()
+    # "a portable toilet", but "plywood": sheet material has no article
+    what = debris.label.lower() if debris.shape == "sheet" else f"a {debris.label.lower()}"
     reasons = []
     checks = (("height_range_m", obj.height_m, HEIGHT_MARGIN_M, "tall", True),
               ("length_range_m", obj.length_m, PLAN_MARGIN_M, "long", lower),
@@ -84,25 +85,25 @@ def envelope_reasons(obj: Measured, debris: DebrisClass) -> list[str]:
     for key, value, margin, word, with_lower in checks:
         bounds = getattr(debris, key)
         if bounds is not None and _within(value, bounds, margin, with_lower):
-            reasons.append(f"{value:.2f} m {word}, where a {what} is {_fmt(bounds)}")
+            reasons.append(f"{value:.2f} m {word}, where {what} is {_fmt(bounds)}")
     if debris.min_aspect is not None and lower:
         aspect = obj.length_m / max(obj.width_m, 1e-6)
         if aspect < debris.min_aspect * (1 - RELATIVE_MARGIN):
-            reasons.append(f"{obj.length_m:.2f} x {obj.width_m:.2f} m in plan is not long and thin enough for a "
+            reasons.append(f"{obj.length_m:.2f} x {obj.width_m:.2f} m in plan is not long and thin enough for "
                            f"{what} (length at least {debris.min_aspect:g} times the width)")  # fmt: skip
     if debris.max_height_over_width is not None:
         limit = debris.max_height_over_width * obj.width_m * (1 + RELATIVE_MARGIN) + HEIGHT_MARGIN_M
         if obj.height_m > limit:
-            reasons.append(f"{obj.height_m:.2f} m tall on a {obj.width_m:.2f} m width: a {what} lying on the "
+            reasons.append(f"{obj.height_m:.2f} m tall on a {obj.width_m:.2f} m width: {what} lying on the "
                            f"ground is at most {debris.max_height_over_width:g} times as tall as wide")  # fmt: skip
     if debris.min_top_fill is not None and obj.mean_height_m is not None and obj.height_m > 0:
         fill = obj.mean_height_m / obj.height_m
         if fill < debris.min_top_fill * (1 - RELATIVE_MARGIN):
-            reasons.append(f"its mean height is {100 * fill:.0f} % of its highest point, where a {what} has a flat "
+            reasons.append(f"its mean height is {100 * fill:.0f} % of its highest point, where {what} has a flat "
                            f"top (at least {100 * debris.min_top_fill:.0f} %)")  # fmt: skip
     if (debris.max_top_roughness_m is not None and obj.top_roughness_m is not None
             and obj.top_roughness_m > debris.max_top_roughness_m * (1 + RELATIVE_MARGIN)):  # fmt: skip
-        reasons.append(f"its top is rough ({100 * obj.top_roughness_m:.1f} cm about a plane), where a {what} is "
+        reasons.append(f"its top is rough ({100 * obj.top_roughness_m:.1f} cm about a plane), where {what} is "
                        f"flat (at most {100 * debris.max_top_roughness_m:.1f} cm)")  # fmt: skip
     return reasons
 
