@@ -1,8 +1,8 @@
 """`debris-twin run`: drone images to the ranked debris list, heatmaps, exports and report, in one command.
 
 The stages are the stage commands themselves, in order, each reading the files the previous one
-wrote (../shared/docs/contracts.md), so a run can be inspected or continued stage by stage. A stage
-is skipped when run.json says it finished with the same options, input contents and code, and
+wrote (the work-folder files each command documents), so a run can be inspected or continued stage
+by stage. A stage is skipped when run.json says it finished with the same options, input contents and code, and
 its outputs are still as it left them; a stage that runs makes every later one run too.
 Reconstruct and segment also resume inside themselves. The keys hold no paths and no times, so a
 work folder moved or copied elsewhere (with its images, or a copy of them) resumes where it was.
