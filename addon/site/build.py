@@ -83,6 +83,8 @@ def build_scene(site: Site, scene: bpy.types.Scene) -> bpy.types.Object:
         ob.color = _colour(obj)
         ob["debris_twin_id"] = obj.id
         ob["debris_twin_class"] = obj.class_id
+        if obj.kind == "tree_shadow":  # casts its shadow on the site; the drone's camera never sees it
+            ob.visible_camera = False
 
     light = site.lighting
     sun_data = bpy.data.lights.new("sun", "SUN")

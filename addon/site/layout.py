@@ -23,6 +23,7 @@ from ...core.errors import InputError
 from ...core.site_spec import SCHEDULE_40, W_SHAPES, SiteSpec
 from . import flight as flightmod
 from . import geometry as geo
+from . import negatives as negmod
 
 STREAM_LAYOUT, STREAM_SHAPES, STREAM_GROUND, STREAM_LIGHT = 1, 2, 3, 4
 GROUND_ID = 1
@@ -344,6 +345,49 @@ def _lighting(spec: SiteSpec) -> Lighting:
     )
 
 
+def _place_negatives(spec: SiteSpec, relief: Relief, occupancy: _Occupancy, clearance: float,
+                     objects: list[Placed]) -> list[tuple[negmod.Negative, Placed, np.ndarray]]:  # fmt: skip
+    """Place the hard negatives after everything else, from their own streams; appended to `objects`."""
+    shapes = np.random.default_rng([spec.seed, negmod.STREAM_NEGATIVE_SHAPES])
+    items = negmod.negative_items(spec, shapes)
+    if not items:
+        return []
+    light = _lighting(spec)
+    spots = negmod.place(spec, items, lambda x, y, yaw, hl, hw: occupancy.try_place(x, y, yaw, hl + clearance,
+                                                                                     hw + clearance),
+                         (light.sun_elevation_deg, light.sun_azimuth_deg),
+                         np.random.default_rng([spec.seed, negmod.STREAM_NEGATIVES]))  # fmt: skip
+    out = []
+    for item, x, y, yaw in spots:
+        matrix = np.eye(4)
+        if item.airborne:
+            matrix[:3, :3], matrix[:3, 3] = geo.rot_z(yaw), (x, y, float(relief(np.array(x), np.array(y))))
+        elif item.drape is None:
+            origin, rot = _plane_under(relief, x, y, yaw, 2 * item.hl, 2 * item.hw)
+            matrix[:3, :3], matrix[:3, 3] = rot, origin
+        mesh = item.mesh if item.mesh is not None else geo.Mesh(np.zeros((0, 3)), np.zeros((0, 3), int))
+        details = {**item.details, "footprint": {"x": x, "y": y, "yaw_deg": math.degrees(yaw),
+                                                 "half_length_m": item.hl, "half_width_m": item.hw}}  # fmt: skip
+        obj = Placed(GROUND_ID + 1 + len(objects), item.name, 0, item.kind, mesh, item.materials, matrix, details,
+                     float(shapes.random()))  # fmt: skip
+        objects.append(obj)
+        plan = np.array([[math.cos(yaw), -math.sin(yaw), x], [math.sin(yaw), math.cos(yaw), y], [0.0, 0.0, 1.0]])
+        out.append((item, obj, plan))
+    return out
+
+
+def _finish_negatives(negatives: list[tuple[negmod.Negative, Placed, np.ndarray]], ground: GroundGrid,
+                      pad: float) -> None:  # fmt: skip
+    """Pads under the solid hard negatives, then the flat ones draped over the finished ground."""
+    for item, obj, _plan in negatives:
+        if item.drape is None and not item.airborne:
+            _flatten(ground, obj, item.hl, item.hw, pad)
+    height = negmod.ground_sampler(ground.xs, ground.ys, ground.z)
+    for item, obj, plan in negatives:
+        if item.drape is not None:
+            obj.mesh = item.drape(height, plan)
+
+
 def build_site(spec: SiteSpec) -> Site:
     """Lay out the site of a spec: deterministic in the spec and its seed."""
     relief = Relief(spec)
@@ -395,6 +439,7 @@ def build_site(spec: SiteSpec) -> Site:
     for item in fences:
         objects.append(Placed(GROUND_ID + 1 + len(objects), item.name, 0, item.kind, item.mesh, item.materials,
                               np.eye(4), item.details, float(shapes.random())))  # fmt: skip
+    negatives = _place_negatives(spec, relief, occupancy, clearance, objects)
     counts: dict[str, int] = {}
     for obj in objects:
         counts[obj.name] = counts.get(obj.name, 0) + 1
@@ -412,4 +457,5 @@ def build_site(spec: SiteSpec) -> Site:
     ground = _ground_grid(spec, relief, bounds)
     for _item, obj, hl, hw in placed:
         _flatten(ground, obj, hl, hw, pad)
+    _finish_negatives(negatives, ground, pad)
     return Site(spec, objects, ground, _lighting(spec), shots, intrinsics)

@@ -10,6 +10,8 @@ ground's gravel and grass from its point attributes `gravel` and `grass`.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import bpy
 
 _CACHE_TAG = "debris_twin_site"
@@ -174,6 +176,62 @@ def _fabric(g: _Graph) -> None:
     g.surface(g.mix(1.0, g.object_color(), weave, "MULTIPLY"), roughness=0.9)
 
 
+TEXTURES = Path(__file__).resolve().parent / "textures"
+TILE_GSD_M = 0.0525  # ground size of a tile's pixel (textures/NOTICE.md)
+
+
+def _tile(g: _Graph, name: str) -> bpy.types.NodeSocket:
+    """A photo tile of textures/ (cut from a real survey) repeated mirrored at its true ground size."""
+    image = bpy.data.images.load(str(TEXTURES / f"{name}.jpg"), check_existing=True)
+    w, h = image.size
+    mapping = g.node("ShaderNodeMapping")
+    g.link(g.coords(), mapping.inputs["Vector"])
+    mapping.inputs["Scale"].default_value = (1.0 / (w * TILE_GSD_M), 1.0 / (h * TILE_GSD_M), 1.0)
+    node = g.node("ShaderNodeTexImage", image=image, extension="MIRROR", interpolation="Linear")
+    g.link(mapping.outputs["Vector"], node.inputs["Vector"])
+    return node.outputs["Color"]
+
+
+def _precast(g: _Graph, low: tuple, high: tuple) -> None:
+    """Precast concrete: pale, smooth at a metre, pitted and stained at a few centimetres."""
+    co = g.coords()
+    c = g.ramp(g.noise(co, 1.2, 5.0, 0.55).outputs["Fac"], [(0.3, low), (0.7, high)])
+    speck = g.ramp(g.noise(co, 14.0, 2.0).outputs["Fac"], [(0.3, (0.88, 0.88, 0.88)), (0.7, (1.06, 1.06, 1.06))])
+    stain = g.ramp(g.noise(co, 0.6, 3.0, 0.6, 0.5).outputs["Fac"], [(0.55, (1.0, 1.0, 1.0)), (0.8, (0.8, 0.77, 0.7))])
+    g.surface(g.mix(1.0, g.mix(1.0, c, speck, "MULTIPLY"), stain, "MULTIPLY"), roughness=0.88)
+
+
+def _rock(g: _Graph, low: tuple, high: tuple, scale: float) -> None:
+    co = g.coords()
+    c = g.ramp(g.noise(co, scale, 7.0, 0.65, 0.4).outputs["Fac"], [(0.3, low), (0.7, high)])
+    grain = g.node("ShaderNodeTexVoronoi")
+    g.link(co, grain.inputs["Vector"])
+    grain.inputs["Scale"].default_value = scale * 8
+    speck = g.ramp(grain.outputs["Distance"], [(0.0, (0.7, 0.7, 0.7)), (0.5, (1.1, 1.1, 1.1))])
+    g.surface(g.mix(1.0, c, speck, "MULTIPLY"), roughness=0.95, specular=0.2)
+
+
+def _asphalt(g: _Graph) -> None:
+    co = g.coords()
+    # The tile is a sunlit pale road seen through a camera's tone curve: darkened to an asphalt's albedo.
+    wear = g.ramp(g.noise(co, 0.4, 4.0, 0.6).outputs["Fac"], [(0.3, (0.3, 0.3, 0.3)), (0.7, (0.45, 0.45, 0.45))])
+    g.surface(g.mix(1.0, _tile(g, "asphalt"), wear, "MULTIPLY"), roughness=0.85, specular=0.25)
+
+
+def _litter(g: _Graph) -> None:
+    """Paper, plastic bags, cans and cups: one flat colour a piece, picked by the piece's `part`."""
+    r = g.node("ShaderNodeValToRGB")
+    g.link(g.attribute("part").outputs["Fac"], r.inputs["Factor"])
+    r.color_ramp.interpolation = "CONSTANT"
+    stops = [(0.0, (0.85, 0.85, 0.82)), (0.3, (0.05, 0.05, 0.06)), (0.45, (0.05, 0.15, 0.6)), (0.6, (0.6, 0.05, 0.03)),
+             (0.75, (0.8, 0.65, 0.1)), (0.88, (0.45, 0.45, 0.42))]  # fmt: skip
+    while len(r.color_ramp.elements) < len(stops):
+        r.color_ramp.elements.new(0.5)
+    for element, (pos, color) in zip(r.color_ramp.elements, stops, strict=True):
+        element.position, element.color = pos, (*color, 1.0)
+    g.surface(r.outputs["Color"], roughness=0.5, specular=0.4)
+
+
 PRESETS = {
     "ground": _ground,
     "plywood": _plywood,
@@ -194,6 +252,18 @@ PRESETS = {
     "soil": _soil,
     "fence_post": lambda g: _metal(g, (0.6, 0.62, 0.63), 0.2, 0.7, 2.0),
     "fence_screen": _fabric,
+    # Hard negatives (addon/site/negatives.py).
+    "precast": lambda g: _precast(g, (0.5, 0.5, 0.48), (0.74, 0.73, 0.7)),
+    "precast_inside": lambda g: _precast(g, (0.12, 0.12, 0.115), (0.24, 0.235, 0.225)),
+    "iron": lambda g: _metal(g, (0.07, 0.07, 0.07), 0.6, 0.5, 4.0),
+    "rock": lambda g: _rock(g, (0.2, 0.19, 0.17), (0.5, 0.46, 0.41), 3.0),
+    "rubble": lambda g: _rock(g, (0.3, 0.28, 0.25), (0.6, 0.58, 0.55), 6.0),
+    "asphalt": _asphalt,
+    "dirt_road": lambda g: _rock(g, (0.3, 0.24, 0.17), (0.52, 0.44, 0.33), 1.0),
+    "mud": lambda g: _rock(g, (0.05, 0.04, 0.03), (0.13, 0.1, 0.07), 2.0),
+    "water": lambda g: g.surface((0.015, 0.02, 0.025), roughness=0.04, specular=0.7),
+    "litter": _litter,
+    "canopy": lambda g: _plastic(g, (0.05, 0.15, 0.04), scale=2.0, contrast=0.2),
 }
 
 
