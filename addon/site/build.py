@@ -88,9 +88,11 @@ def build_scene(site: Site, scene: bpy.types.Scene) -> bpy.types.Object:
 
     light = site.lighting
     sun_data = bpy.data.lights.new("sun", "SUN")
-    sun_data.energy = light.sun_strength
+    # Overcast (a camera effect of the spec): the sun fades behind cloud, its shadows soften, the grey sky fills.
+    overcast = site.spec.camera_effects.overcast
+    sun_data.energy = light.sun_strength * (1.0 - 0.9 * overcast)
     sun_data.color = light.sun_color
-    sun_data.angle = math.radians(light.sun_angle_deg)
+    sun_data.angle = math.radians(light.sun_angle_deg + 60.0 * overcast)
     sun = _link(collection, "sun", sun_data)
     el, az = math.radians(light.sun_elevation_deg), math.radians(light.sun_azimuth_deg)
     towards_sun = Vector((math.cos(el) * math.sin(az), math.cos(el) * math.cos(az), math.sin(el)))
@@ -101,8 +103,9 @@ def build_scene(site: Site, scene: bpy.types.Scene) -> bpy.types.Object:
     if world.node_tree is None:  # Blender before 5.0 makes worlds without nodes
         world.use_nodes = True
     background = next(n for n in world.node_tree.nodes if n.bl_idname == "ShaderNodeBackground")
-    background.inputs["Color"].default_value = (*light.sky_color, 1.0)
-    background.inputs["Strength"].default_value = light.sky_strength
+    sky = np.array(light.sky_color) * (1.0 - overcast) + np.array([0.85, 0.87, 0.9]) * overcast
+    background.inputs["Color"].default_value = (*sky, 1.0)
+    background.inputs["Strength"].default_value = light.sky_strength * (1.0 + 2.5 * overcast)
     scene.world = world
 
     k = site.intrinsics

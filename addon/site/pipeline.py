@@ -25,7 +25,7 @@ from ...core.errors import InputError
 from ...core.plyio import GeoOrigin, PointCloud, make_points
 from ...core.site_spec import SiteSpec, load_spec
 from ...core.tables import load_classes
-from . import build, flight, render, truth
+from . import build, effects, flight, render, truth
 from .layout import Site, build_site
 
 STREAM_GPS = 6
@@ -174,7 +174,16 @@ def render_views(
         paths = _paths(sitedir, shot.name)
         start = time.perf_counter()
         build.pose_camera(camera, shot.R, shot.t)
-        jpg, depth, ids = render.render_view(scene, work, Path(shot.name).stem, spec.render.jpeg_quality)
+        fx = spec.camera_effects
+        jpg, depth, ids = render.render_view(scene, work, Path(shot.name).stem, spec.render.jpeg_quality, fx.post)
+        if fx.post:
+            # Along the flight: towards the next photo of the line, or from the one before at its end.
+            j = i + 1 if i + 1 < len(site.shots) and site.shots[i + 1].line == shot.line else i - 1
+            motion = (site.shots[j].center - shot.center) * (1 if j > i else -1) if j >= 0 else np.zeros(3)
+            photo = jpg.with_suffix(".jpg")
+            effects.finish_photo(jpg, photo, fx, np.random.default_rng([spec.seed, effects.STREAM_EFFECTS, i]),
+                                 effects.image_direction(shot.R, motion), spec.render.jpeg_quality)  # fmt: skip
+            jpg = photo
         if ids.max() >= len(lut):
             raise RuntimeError(f"{shot.name}: the render holds pass index {ids.max()}, beyond the site's objects")
         truth.write_png(paths["label"], lut[ids])

@@ -76,15 +76,30 @@ def _jpeg_settings(scene: bpy.types.Scene, quality: int) -> None:
     s.quality = quality
 
 
-def render_view(scene: bpy.types.Scene, workdir: Path, stem: str, quality: int) -> tuple[Path, np.ndarray, np.ndarray]:
-    """Render the scene's camera: (JPEG path in workdir, depth (H, W) float32 with inf for no hit, ids (H, W))."""
+def _png_settings(scene: bpy.types.Scene) -> None:
+    s = scene.render.image_settings
+    if hasattr(s, "media_type"):
+        s.media_type = "IMAGE"
+    s.file_format = "PNG"
+    s.color_mode = "RGB"
+    s.color_depth = "16"
+    s.compression = 0
+
+
+def render_view(scene: bpy.types.Scene, workdir: Path, stem: str, quality: int,
+                lossless: bool = False) -> tuple[Path, np.ndarray, np.ndarray]:  # fmt: skip
+    """Render the scene's camera: (JPEG path in workdir, depth (H, W) float32 with inf for no hit, ids (H, W)).
+    lossless: a 16-bit PNG instead of the JPEG, for camera effects to finish (addon/site/effects.py)."""
     exr_path = workdir / f"{stem}.exr"
-    jpg_path = workdir / f"{stem}.jpg"
+    jpg_path = workdir / f"{stem}.png" if lossless else workdir / f"{stem}.jpg"
     _exr_settings(scene)
     scene.render.filepath = str(exr_path)
     # Named, so the add-on's operator renders the site's scene, not whichever one the window shows.
     bpy.ops.render.render(write_still=True, scene=scene.name)
-    _jpeg_settings(scene, quality)
+    if lossless:
+        _png_settings(scene)
+    else:
+        _jpeg_settings(scene, quality)
     bpy.data.images["Render Result"].save_render(str(jpg_path), scene=scene)
     parts = exr.read_parts(exr_path)
     exr_path.unlink()
