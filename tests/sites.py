@@ -22,6 +22,20 @@ def brighton_beach() -> Path | None:
     return None
 
 
+def site_module(name: str):  # noqa: ANN201 (a module of the extension's package)
+    """addon.site.<name> under the package name scripts/make_site.py loads the extension with."""
+    import importlib
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+    try:
+        import make_site
+    finally:
+        sys.path.pop(0)
+    make_site.load_extension()
+    return importlib.import_module(f"{make_site.PACKAGE}.addon.site.{name}")
+
+
 def standard_objects(seed: int = 1) -> list[SiteObject]:
     """Plywood stacks, a portable toilet, PVC and steel pipes and a W12x26 girder, at random yaws."""
     rng = np.random.default_rng(seed)

@@ -10,10 +10,8 @@ similarity (a tilt, a scale and a shift), as SfM would give them. The demo site 
 
 from __future__ import annotations
 
-import importlib
 import json
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +23,7 @@ from debris_twin.georef_fit import capture_order, fit_gps, fit_info, level_from_
 from debris_twin.images import ImageInfo, focal_px_from_exif, read_image_info
 from debris_twin.reconstruct import focal_prior_source
 from debris_twin.site_spec import load_spec, parse_spec
+from sites import site_module
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENES = ROOT / "scenes"
@@ -32,14 +31,7 @@ STREAM_GPS = 6  # addon/site/pipeline.py's random stream for the GPS
 
 
 def _addon():
-    sys.path.insert(0, str(ROOT / "scripts"))
-    try:
-        import make_site
-    finally:
-        sys.path.pop(0)
-    make_site.load_extension()
-    return (importlib.import_module(f"{make_site.PACKAGE}.addon.site.layout"),
-            importlib.import_module(f"{make_site.PACKAGE}.addon.site.flight"))  # fmt: skip
+    return site_module("layout"), site_module("flight")
 
 
 def _flight(spec):

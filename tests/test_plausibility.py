@@ -4,9 +4,7 @@ on, is reported as unclassified with the reason, and never rated as a missile.""
 from __future__ import annotations
 
 import csv
-import importlib
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +17,7 @@ from debris_twin.plyio import GeoOrigin, read_ply, write_ply
 from debris_twin.site_spec import load_spec
 from debris_twin.synthetic import SiteObject, SyntheticSite, sample_site
 from debris_twin.tables import load_classes
+from sites import site_module
 
 CLASSES = load_classes()
 ROOT = Path(__file__).resolve().parents[1]
@@ -86,13 +85,13 @@ def test_evidence_across_views():
 
 
 def _layout():
-    sys.path.insert(0, str(ROOT / "scripts"))
-    try:
-        import make_site
-    finally:
-        sys.path.pop(0)
-    make_site.load_extension()
-    return importlib.import_module(f"{make_site.PACKAGE}.addon.site.layout")
+    return site_module("layout")
+
+
+# Clutter that no debris class's envelope admits. Hard negatives such as rocks, puddles or culvert
+# pieces can have a debris class's size: what tells them apart is the flatness of a top, the views'
+# agreement and, above all, the network, so they are not asserted here.
+SIZED_APART = ("container", "vehicle", "building_frame", "fence", "soil_pile")
 
 
 @pytest.mark.parametrize("spec", sorted(p.name for p in (ROOT / "scenes").glob("*.toml")))
@@ -106,10 +105,13 @@ def test_every_object_of_the_shipped_sites_fits_its_class_and_no_clutter_fits_an
             debris += 1
             name = CLASSES[obj.class_id].name
             assert not envelope_reasons(Measured(name, *size), CLASSES[obj.class_id]), (obj.name, size)
-        else:  # containers, vehicles, building frames, fences, soil piles
+        elif obj.kind in SIZED_APART:
             fits = [c.name for c in CLASSES.debris if not envelope_reasons(Measured(c.name, *size), c)]
             assert not fits, (obj.name, obj.kind, size, fits)
-    assert debris > 0
+        elif obj.kind == "precast_box":  # the real survey's "toilets": too low for one
+            toilet = CLASSES.by_name("portable_toilet")
+            assert envelope_reasons(Measured("portable_toilet", *size), toilet), (obj.name, size)
+    assert debris > 0 or spec == "hard_negatives.toml"  # the one site without debris
 
 
 def _rows(path):

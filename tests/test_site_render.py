@@ -10,7 +10,6 @@
 
 from __future__ import annotations
 
-import importlib
 import json
 import math
 import subprocess
@@ -23,6 +22,7 @@ from PIL import Image
 
 from debris_twin import cameras, envelope, exif, plyio, tables
 from debris_twin.site_spec import load_spec
+from sites import site_module
 
 ROOT = Path(__file__).resolve().parent.parent
 SCRIPT = ROOT / "scripts" / "make_site.py"
@@ -31,13 +31,7 @@ PYTHON = sys.executable
 
 
 def _site_modules():
-    sys.path.insert(0, str(ROOT / "scripts"))
-    try:
-        import make_site
-    finally:
-        sys.path.pop(0)
-    make_site.load_extension()
-    return importlib.import_module(f"{make_site.PACKAGE}.addon.site.layout")
+    return site_module("layout")
 
 
 def run_make_site(spec: Path, out: Path, *extra: str) -> subprocess.CompletedProcess:

@@ -13,6 +13,7 @@ import pytest
 
 from debris_twin.errors import InputError
 from debris_twin.site_spec import load_spec, parse_spec
+from sites import site_module
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENES = ROOT / "scenes"
@@ -20,14 +21,7 @@ TINY = SCENES / "tiny.toml"
 
 
 def _modules():
-    sys.path.insert(0, str(ROOT / "scripts"))
-    try:
-        import make_site
-    finally:
-        sys.path.pop(0)
-    make_site.load_extension()
-    return (importlib.import_module(f"{make_site.PACKAGE}.addon.site.layout"),
-            importlib.import_module(f"{make_site.PACKAGE}.addon.site.geometry"))  # fmt: skip
+    return site_module("layout"), site_module("geometry")
 
 
 def tiny_data() -> dict:

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import importlib
-import sys
 from pathlib import Path
 
 import pytest
+
+from sites import site_module
 
 bpy = pytest.importorskip("bpy")
 
@@ -14,13 +14,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def _ui():
-    sys.path.insert(0, str(ROOT / "scripts"))
-    try:
-        import make_site
-    finally:
-        sys.path.pop(0)
-    make_site.load_extension()
-    return importlib.import_module(f"{make_site.PACKAGE}.addon.site.ui")
+    return site_module("ui")
 
 
 def test_operator_builds_a_scene_and_renders_one_view(tmp_path):
