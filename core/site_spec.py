@@ -61,6 +61,7 @@ class Ground:
     mesh_spacing_m: float = 0.25
     gravel: float = 0.3
     grass: float = 0.2
+    texture: str = "procedural"  # or "photo": gravel and grass from tiles of a real survey (docs/synthetic_sites.md)
 
 
 @dataclass(frozen=True)
@@ -194,6 +195,8 @@ class SiteSpec:
             del data["hard_negatives"]
         if self.camera_effects == CameraEffects():
             del data["camera_effects"]
+        if data["ground"]["texture"] == "procedural":
+            del data["ground"]["texture"]
         return hashlib.sha256(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
@@ -355,6 +358,7 @@ def parse_spec(data: dict, source: str = "<spec>") -> SiteSpec:
         mesh_spacing_m=g.number("mesh_spacing_m", 0.25, 0.05, 2.0),
         gravel=g.number("gravel", 0.3, 0.0, 1.0),
         grass=g.number("grass", 0.2, 0.0, 1.0),
+        texture=g.string("texture", "procedural", ("procedural", "photo")),
     )
     g.done()
 

@@ -25,7 +25,7 @@ GSD_M = 0.0525  # metres a pixel of the downscaled survey (84 m footprint over 1
 TILES = {
     "grass": ("DJI_0031.JPG", (230, 420, 590, 780), "mown lawn with mower stripes"),
     "asphalt": ("DJI_0033.JPG", (625, 550, 785, 678), "worn asphalt of a park road, cracks, no shadow"),
-    "gravel": ("DJI_0033.JPG", (1500, 60, 1600, 220), "reddish crushed-stone gravel of a parking area"),
+    "gravel": ("DJI_0033.JPG", (1500, 90, 1600, 250), "reddish crushed-stone gravel of a parking area"),
 }
 
 NOTICE_HEAD = """# Ground texture tiles

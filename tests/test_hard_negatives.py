@@ -1,5 +1,6 @@
 """Hard negatives: the [hard_negatives] spec table, their layout (class 0, in range, clear of debris), specs
-without them unchanged, and one small render of two of them."""
+without them unchanged, one small render of two of them on the photo-textured ground, and the camera
+effects ([camera_effects]) on their own and in that render."""
 
 from __future__ import annotations
 
@@ -178,6 +179,7 @@ size_m = [7.0, 5.0]
 origin = { lat = 29.76, lon = -95.37, alt = 15.0 }
 [ground]
 relief_m = 0.02
+texture = "photo"
 [hard_negatives.precast_box]
 count = 1
 open_top = 1.0
@@ -265,6 +267,27 @@ def test_camera_effects_parse_default_off_and_keep_the_digest():
         data["camera_effects"] = bad
         with pytest.raises(InputError, match=key):
             parse_spec(data, "tiny.toml")
+
+
+def test_the_ground_texture_is_a_spec_key_that_leaves_old_digests_alone():
+    data = _data(SCENES / "tiny.toml")
+    spec = parse_spec(data, "tiny.toml")
+    assert spec.ground.texture == "procedural"
+    data["ground"]["texture"] = "procedural"
+    assert parse_spec(data, "tiny.toml").digest() == spec.digest()
+    data["ground"]["texture"] = "photo"
+    assert parse_spec(data, "tiny.toml").digest() != spec.digest()
+    data["ground"]["texture"] = "satellite"
+    with pytest.raises(InputError, match="'ground.texture'"):
+        parse_spec(data, "tiny.toml")
+    # The tiles ship with the add-on, small, beside the notice that says where they come from.
+    textures = ROOT / "addon" / "site" / "textures"
+    tiles = sorted(textures.glob("*.jpg"))
+    assert {t.stem for t in tiles} == {"asphalt", "grass", "gravel"}
+    assert sum(t.stat().st_size for t in tiles) < 1.5e6
+    assert all(max(Image.open(t).size) <= 512 for t in tiles)
+    notice = (textures / "NOTICE.md").read_text()
+    assert all(t.name in notice for t in tiles) and "Toffanin" in (textures / "LICENSE").read_text()
 
 
 def test_camera_effects_on_a_flat_grey_photo():

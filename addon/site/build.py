@@ -69,7 +69,7 @@ def build_scene(site: Site, scene: bpy.types.Scene) -> bpy.types.Object:
     scene.collection.children.link(collection)
 
     ground_mesh = site.ground.mesh()
-    me = mesh_data("ground", ground_mesh, ("ground",))
+    me = mesh_data("ground", ground_mesh, ("ground_photo" if site.spec.ground.texture == "photo" else "ground",))
     for name, values in (("gravel", site.ground.gravel), ("grass", site.ground.grass)):
         attr = me.attributes.new(name, "FLOAT", "POINT")
         attr.data.foreach_set("value", values.astype(np.float32).ravel())

@@ -106,6 +106,21 @@ def _ground(g: _Graph) -> None:
     g.surface(color, roughness=0.95, specular=0.2)
 
 
+def _ground_photo(g: _Graph) -> None:
+    """The ground with its gravel and grass from photo tiles of a real survey (textures/), the dirt procedural."""
+    co = g.coords()
+    dirt = g.ramp(g.noise(co, 0.9, 6.0, 0.6, 0.3).outputs["Fac"],
+                  [(0.3, (0.16, 0.11, 0.07)), (0.5, (0.33, 0.24, 0.15)), (0.7, (0.45, 0.37, 0.26))])  # fmt: skip
+    speck = g.ramp(g.noise(co, 9.0, 2.0, 0.5).outputs["Fac"], [(0.35, (0.7, 0.7, 0.7)), (0.65, (1.2, 1.2, 1.2))])
+    dirt = g.mix(1.0, dirt, speck, "MULTIPLY")
+    # The tiles are photos through a camera's tone curve in sun: scaled down to the albedo of the ground.
+    gravel = g.mix(1.0, _tile(g, "gravel", blend=True), (0.45, 0.45, 0.45), "MULTIPLY")
+    grass = g.mix(1.0, _tile(g, "grass", blend=True), (0.45, 0.45, 0.45), "MULTIPLY")
+    color = g.mix(g.attribute("gravel").outputs["Fac"], dirt, gravel)
+    color = g.mix(g.attribute("grass").outputs["Fac"], color, grass)
+    g.surface(color, roughness=0.95, specular=0.2)
+
+
 def _plywood(g: _Graph) -> None:
     co = g.coords()
     wave = g.node("ShaderNodeTexWave", wave_type="BANDS", bands_direction="X", wave_profile="SIN")
@@ -180,16 +195,24 @@ TEXTURES = Path(__file__).resolve().parent / "textures"
 TILE_GSD_M = 0.0525  # ground size of a tile's pixel (textures/NOTICE.md)
 
 
-def _tile(g: _Graph, name: str) -> bpy.types.NodeSocket:
-    """A photo tile of textures/ (cut from a real survey) repeated mirrored at its true ground size."""
+def _tile(g: _Graph, name: str, blend: bool = False) -> bpy.types.NodeSocket:
+    """A photo tile of textures/ (cut from a real survey) repeated mirrored at its true ground size. blend: mixed
+    by slow noise with a second copy turned 37 degrees, so the repeats of a small tile do not line up in rows."""
     image = bpy.data.images.load(str(TEXTURES / f"{name}.jpg"), check_existing=True)
     w, h = image.size
-    mapping = g.node("ShaderNodeMapping")
-    g.link(g.coords(), mapping.inputs["Vector"])
-    mapping.inputs["Scale"].default_value = (1.0 / (w * TILE_GSD_M), 1.0 / (h * TILE_GSD_M), 1.0)
-    node = g.node("ShaderNodeTexImage", image=image, extension="MIRROR", interpolation="Linear")
-    g.link(mapping.outputs["Vector"], node.inputs["Vector"])
-    return node.outputs["Color"]
+    colours = []
+    for turn in ((0.0, 0.37) if blend else (0.0,)):
+        mapping = g.node("ShaderNodeMapping")
+        g.link(g.coords(), mapping.inputs["Vector"])
+        mapping.inputs["Scale"].default_value = (1.0 / (w * TILE_GSD_M), 1.0 / (h * TILE_GSD_M), 1.0)
+        mapping.inputs["Rotation"].default_value = (0.0, 0.0, turn * 1.7)
+        node = g.node("ShaderNodeTexImage", image=image, extension="MIRROR", interpolation="Linear")
+        g.link(mapping.outputs["Vector"], node.inputs["Vector"])
+        colours.append(node.outputs["Color"])
+    if not blend:
+        return colours[0]
+    mask = g.ramp(g.noise(g.coords(), 0.3, 2.0, 0.5).outputs["Fac"], [(0.42, (0, 0, 0)), (0.58, (1, 1, 1))])
+    return g.mix(mask, colours[0], colours[1])
 
 
 def _precast(g: _Graph, low: tuple, high: tuple) -> None:
@@ -234,6 +257,7 @@ def _litter(g: _Graph) -> None:
 
 PRESETS = {
     "ground": _ground,
+    "ground_photo": _ground_photo,
     "plywood": _plywood,
     "steel_painted": lambda g: _metal(g, g.object_color(), 0.5, 0.3, 2.0),
     "pvc": lambda g: _plastic(g, (0.82, 0.83, 0.84), scale=2.5, contrast=0.12),
