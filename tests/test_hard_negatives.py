@@ -309,3 +309,20 @@ def test_camera_effects_on_a_flat_grey_photo():
     assert 0.05 < blurred[10, 19].mean() < 0.95 and blurred[10, 10].mean() == 0.0
     across = effects.apply(edge, CameraEffects(motion_blur_px=6.0), rng, (0.0, 1.0))
     np.testing.assert_allclose(across, edge, atol=1e-9)
+
+
+def test_the_extension_zip_carries_the_texture_tiles(tmp_path):
+    import zipfile
+
+    cli = Path(sys.executable).parent.parent / "lib" / "python3.11" / "site-packages" / "bpy" / "5.0" / "scripts" / \
+        "addons_core" / "bl_pkg" / "cli" / "blender_ext.py"
+    if not cli.is_file():
+        pytest.skip("Blender's extension CLI is not in this environment")
+    build = subprocess.run([sys.executable, str(cli), "build", "--source-dir", str(ROOT), "--output-dir",
+                            str(tmp_path)], capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert build.returncode == 0, build.stdout + build.stderr
+    (zip_path,) = tmp_path.glob("debris_twin-*.zip")
+    names = set(zipfile.ZipFile(zip_path).namelist())
+    tiles = ("asphalt.jpg", "grass.jpg", "gravel.jpg", "NOTICE.md", "LICENSE")
+    assert {f"addon/site/textures/{n}" for n in tiles} <= names
+    assert {"addon/site/negatives.py", "addon/site/effects.py", "core/site_extras.py"} <= names
