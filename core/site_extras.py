@@ -56,8 +56,8 @@ class Roads:
     count: int = 0
     width_m: tuple[float, float] = (3.0, 6.0)
     length_m: tuple[float, float] = (10.0, 20.0)
-    surface: str = "mixed"  # asphalt, dirt or mixed (each road draws one)
-    edge: str = "mixed"  # curb (raised kerbs), drop (a raised road: the shoulder drops off) or mixed
+    surface: str = "mixed"  # asphalt, dirt or mixed (alternating, asphalt first)
+    edge: str = "mixed"  # curb (raised kerbs), drop (a raised road: the shoulder drops off) or mixed (alternating)
     edge_height_m: tuple[float, float] = (0.08, 0.2)
 
 

@@ -317,10 +317,11 @@ def negative_items(spec: SiteSpec, rng: np.random.Generator) -> list[Negative]:
         items.append(Negative("rubble_pile", "rubble_pile", float(max(-lo[0], hi[0])), float(max(-lo[1], hi[1])),
                               ("rubble", "precast"), {"radius_m": radius, "height_m": h}, mesh))  # fmt: skip
     rd = hn.road
-    for _ in range(rd.count):
+    for k in range(rd.count):
         length, width = float(rng.uniform(*rd.length_m)), float(rng.uniform(*rd.width_m))
-        surface = rd.surface if rd.surface != "mixed" else ("asphalt", "dirt")[int(rng.integers(2))]
-        edge = rd.edge if rd.edge != "mixed" else ("curb", "drop")[int(rng.integers(2))]
+        # Mixed alternates, so that two roads show both: asphalt with kerbs first, then dirt with a dropped edge.
+        surface = rd.surface if rd.surface != "mixed" else ("asphalt", "dirt")[k % 2]
+        edge = rd.edge if rd.edge != "mixed" else ("curb", "drop")[k % 2]
         h = float(rng.uniform(*rd.edge_height_m))
         items.append(Negative("road", "road", length / 2, width / 2, ("asphalt", "dirt_road", "precast"),
                               {"length_m": length, "width_m": width, "surface": surface, "edge": edge,
