@@ -9,7 +9,8 @@ object rests on the plane fitted to the ground under it, and the ground under it
 flattened to that plane (a pad, as on a graded site), so objects neither float nor sink and their
 2.5D envelope is measured from the ground they stand on.
 
-Ids (the render's pass index): 1 is the ground, then debris, then background clutter; 0 is nothing.
+Ids (the render's pass index): 1 is the ground, then debris, then background clutter, then the hard
+negatives (addon/site/negatives.py, background too); 0 is nothing.
 """
 
 from __future__ import annotations
