@@ -18,7 +18,7 @@ from .tables import load_classes
 # Per-object facts risk needs beyond debris.csv: a rod's length, and volume and mass unrounded.
 OBJECT_EXTRAS = ("id", "class_id", "volume_m3", "mass_kg", "length_m", "width_m", "base", "filled_share",
                  "unsurveyed_share", "unclassified_reason", "mean_confidence", "mean_views", "top_roughness_m",
-                 "top_height_m")
+                 "top_height_m", "volume_method")
 STALE_AFTER_MEASURE = ("risk.ply", "heatmap_cat*.png", "heatmap_ke.png")
 
 
@@ -67,7 +67,7 @@ def table_rows(result: MeasureResult) -> list[dict]:
             "x": o.x, "y": o.y, "z": o.z, "footprint_m2": o.footprint_m2, "height_m": o.height_m,
             "volume_m3": o.volume_m3, "volume_err_m3": o.volume_err_m3,
             "mass_kg": None if o.is_unclassified else o.mass_kg, "labelled_as": o.class_name,
-            "unclassified_reason": o.unclassified_reason,
+            "unclassified_reason": o.unclassified_reason, "volume_method": o.volume_method,
         }  # fmt: skip
         for o in result.objects
     ]

@@ -21,7 +21,7 @@ from .errors import InputError
 
 MEASURE_COLUMNS = (
     "id", "class", "n_points", "x", "y", "z", "footprint_m2", "height_m", "volume_m3", "volume_err_m3", "mass_kg",
-    "labelled_as", "unclassified_reason",
+    "labelled_as", "unclassified_reason", "volume_method",
 )  # fmt: skip
 _NUMBERS = MEASURE_COLUMNS[3:11]
 _NON_NEGATIVE = ("footprint_m2", "height_m", "volume_m3", "volume_err_m3", "mass_kg")

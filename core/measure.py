@@ -71,6 +71,7 @@ from .errors import InputError
 from .ground import Plane, fit_height_plane_robust, fit_plane_ransac
 from .plausibility import Measured, assess, per_object_evidence
 from .plyio import PointCloud, check_coordinate_precision
+from .rods import measure_rod
 from .tables import ClassTable
 
 SUBSAMPLES = 3  # per cell side, for the share of an outline cell inside an object
@@ -139,6 +140,7 @@ class DebrisObject:
     mean_views: float | None = None  # photos that see each of its points, on average
     top_roughness_m: float | None = None  # spread of its top about a plane, inside its outline
     top_height_m: float | None = None  # TOP_HEIGHT_PERCENTILE of its cells' heights
+    volume_method: str = "grid"  # or a rod's section fit: "cylinder", "rectangle", "outline" (core/rods.py)
 
     @property
     def is_unclassified(self) -> bool:
@@ -687,6 +689,9 @@ def _measure_component(
         "filled_share": float(weights[filled_flat].sum() / max(weights.sum(), 1e-12)),
         "unsurveyed_share": open_share,
         "top_roughness": _top_roughness(footprint, measured, fr, fc, top[footprint] - base, gs),
+        "method": "grid",
+        "base_xyz": np.column_stack([fx, fy, base]),  # for a rod's section fit (core/rods.py)
+        "base_sigma": s_base,
     }
 
 
@@ -815,6 +820,9 @@ def measure_cloud(
             record = _measure_component(site, win, labels_ext[win] == k, cover[win], top[win], top_var[win],
                                         debris.name, warnings)  # fmt: skip
             if record is not None:
+                if debris.shape == "rod":  # by its section's shape where that fits (core/rods.py)
+                    measure_rod(record, q[of_class][point_label == k], debris.envelope_fill < 1.0, noise,
+                                site.outline_sigma, site.scale_sigma)  # fmt: skip
                 record["class"] = debris
                 remap[k] = len(records)
                 records.append(record)
@@ -926,6 +934,7 @@ def _result(
                 unsurveyed_share=rec["unsurveyed_share"],
                 top_roughness_m=rec["top_roughness"],
                 top_height_m=rec["top_height"],
+                volume_method=rec["method"],
             )
         )
     volume_lut = np.zeros(len(records) + 1, dtype=np.float64)

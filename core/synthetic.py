@@ -61,6 +61,7 @@ class SiteObject:
     yaw_deg: float = 0.0
     flange_thickness: float = 0.0
     web_thickness: float = 0.0
+    lift: float = 0.0  # the object's bottom over the ground: a pipe on the pipes under it in a bundle
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -70,8 +71,9 @@ class SiteObject:
     def envelope_volume(self) -> float:
         if self.kind == "pipe":
             r = self.width / 2
-            return (2 + math.pi / 2) * r * r * self.length
-        return self.length * self.width * self.height
+            # The column under the upper half-circle and the box (2r wide, from the ground to the axis) under it.
+            return (2 + math.pi / 2) * r * r * self.length + 2 * self.lift * r * self.length
+        return self.length * self.width * self.height + self.length * self.width * self.lift
 
     @property
     def solid_volume(self) -> float:
@@ -129,7 +131,7 @@ class SyntheticSite:
         u = heading - w * (heading @ w)
         u /= np.linalg.norm(u)
         v = np.cross(w, u)
-        origin = np.array([obj.x, obj.y, float(plane.height(np.array(obj.x), np.array(obj.y)))])
+        origin = np.array([obj.x, obj.y, float(plane.height(np.array(obj.x), np.array(obj.y)))]) + obj.lift * w
         return origin, np.column_stack([u, v, w])
 
 
@@ -294,6 +296,42 @@ def sample_site(
         **{"class": cls_all, "true_instance": inst_all},
     )
     return PointCloud(pts, site.geo, {"synthetic": True})
+
+
+def pipe_bundle(class_id: int, x: float, y: float, length: float, diameter: float, layers: list[int],
+                yaw_deg: float = 0.0, ground: GroundPlane | None = None) -> list[SiteObject]:  # fmt: skip
+    """Pipes of one diameter in layers (layers[0] on the ground), each layer centred on the one below.
+
+    A layer with an odd number fewer pipes than the one below nests in its hollows (axes d sqrt(3)/2
+    higher); otherwise its pipes sit on top of those below (d higher). Every pipe lies in the ground
+    plane's frame at (x, y), so on a slope the pipes of a layer touch as on the flat.
+    """
+    plane = ground or GroundPlane()
+    probe = SyntheticSite((x - 1, x + 1, y - 1, y + 1), [plane])
+    origin, rot = probe.object_frame(SiteObject("pipe", class_id, x, y, length, diameter, diameter, yaw_deg))
+    pipes, lift = [], 0.0
+    for k, n in enumerate(layers):
+        if k:
+            lift += diameter * (math.sqrt(3) / 2 if (layers[k - 1] - n) % 2 else 1.0)
+        for i in range(n):
+            at = origin + (i - (n - 1) / 2) * diameter * rot[:, 1]
+            pipes.append(SiteObject("pipe", class_id, float(at[0]), float(at[1]), length, diameter, diameter,
+                                    yaw_deg, lift=lift))  # fmt: skip
+    return pipes
+
+
+def bundle_envelope_volume(site: SyntheticSite, pipes: list[SiteObject], samples: int = 20001) -> float:
+    """The 2.5D envelope of parallel pipes of one length: L times the area under their upper outline
+    across the axis (the column from the ground to the highest pipe over each point of the plan)."""
+    origin0, rot = site.object_frame(pipes[0])
+    across = np.array([(site.object_frame(p)[0] - origin0) @ rot[:, 1] for p in pipes])
+    radius = np.array([p.width / 2 for p in pipes])
+    lift = np.array([p.lift for p in pipes])
+    v = np.linspace((across - radius).min(), (across + radius).max(), samples)
+    inside = np.maximum(radius[:, None] ** 2 - (v[None, :] - across[:, None]) ** 2, 0.0)
+    top = np.where(np.abs(v[None, :] - across[:, None]) <= radius[:, None],
+                   (lift + radius)[:, None] + np.sqrt(inside), 0.0).max(axis=0)  # fmt: skip
+    return float(np.sum(0.5 * (top[1:] + top[:-1]) * np.diff(v))) * pipes[0].length
 
 
 def demo_site() -> tuple[SyntheticSite, list[SiteObject]]:
