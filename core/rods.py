@@ -249,11 +249,13 @@ def _segments(tops: np.ndarray, jump: float, bend: np.ndarray) -> list[tuple[int
     return [(i, j) for i, j in zip(bounds[:-1], bounds[1:], strict=True) if j > i]
 
 
-def _arcs(runs: list, a: np.ndarray, h: np.ndarray, noise: float, radius: float
-          ) -> tuple[list[tuple[float, float, float]], list[tuple[int, int]], float]:  # fmt: skip
+def _arcs(runs: list, a: np.ndarray, h: np.ndarray, noise: float, radius: float, centres: np.ndarray,
+          tops: np.ndarray) -> tuple[list[tuple[float, float, float]], list[tuple[int, int]], float]:  # fmt: skip
     """Circles of `radius` fitted to the runs' arcs: (the circles that fit, the runs none fits, the sum of
     the squared residuals clipped at three noise sigmas, over all runs: how well the radius suits)."""
     radius = float(radius)
+    reach = 2.5 * noise
+    span = (centres[0] - BIN_M / 2 - reach, centres[-1] + BIN_M / 2 + reach)
     circles, bare, misfit = [], [], 0.0
     for i, j, pick, guess in runs:
         circle, best, run_misfit = None, math.inf, math.inf
@@ -272,7 +274,13 @@ def _arcs(runs: list, a: np.ndarray, h: np.ndarray, noise: float, radius: float
                 # part), its column covering its run's points (beyond them is the noise's smear), and its
                 # height known (a short steep arc slides up and down its circle: seen 2-3 cm high).
                 first, last = np.percentile(ap, [5.0, 95.0])
-                covers = c - r <= first + 2.5 * noise and c + r >= last - 2.5 * noise
+                covers = c - r <= first + reach and c + r >= last - reach
+                # The bins' tops are the outline or over it (the noise only lifts them): a circle over them
+                # anywhere, or beyond the section, is the arc's mirror image (seen: a bundle 21 % large).
+                under = np.abs(centres - c) <= r
+                over = (hc + np.sqrt(np.maximum(r * r - (centres[under] - c) ** 2, 0.0)) - tops[under])
+                inside = span[0] <= c - r and c + r <= span[1] and (len(over) == 0 or over.max() <= 3 * noise)
+                covers = covers and inside
                 if good and sigma < best and hc > r - 3 * noise and np.median(hp - hc) > -0.25 * r and covers \
                         and math.sqrt(max(cov[1, 1], 0.0)) <= 0.1 * noise:  # fmt: skip
                     circle, best = (c, hc, r), sigma
@@ -336,8 +344,8 @@ def _outline(a: np.ndarray, h: np.ndarray, band: float, noise: float
         # The widest arc's radius is a few per cent off (a crest between two hollows is a short arc): the
         # radius is the one that suits all the arcs best, within 15 % of it.
         trials = [radius * f for f in np.linspace(0.85, 1.15, 13)]
-        misfits = [_arcs(runs, a, h, noise, r)[2] for r in trials]
-        circles, bare, _ = _arcs(runs, a, h, noise, trials[int(np.argmin(misfits))])
+        misfits = [_arcs(runs, a, h, noise, r, centres, tops)[2] for r in trials]
+        circles, bare, _ = _arcs(runs, a, h, noise, trials[int(np.argmin(misfits))], centres, tops)
     for c, hc, r in circles:
         inside = np.abs(fine - c) <= r
         outline[inside] = np.maximum(outline[inside], hc + np.sqrt(np.maximum(r * r - (fine[inside] - c) ** 2, 0.0)))
