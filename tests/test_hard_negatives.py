@@ -17,6 +17,7 @@ from PIL import Image
 
 from debris_twin.errors import InputError
 from debris_twin.site_spec import load_spec, parse_spec
+from sites import site_module
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENES = ROOT / "scenes"
@@ -27,13 +28,7 @@ KINDS = ("culvert", "precast_box", "manhole", "rock", "rubble_pile", "road", "ty
 
 
 def _layout():
-    sys.path.insert(0, str(ROOT / "scripts"))
-    try:
-        import make_site
-    finally:
-        sys.path.pop(0)
-    make_site.load_extension()
-    return importlib.import_module(f"{make_site.PACKAGE}.addon.site.layout")
+    return site_module("layout")
 
 
 def _data(path: Path) -> dict:

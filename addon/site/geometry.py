@@ -258,16 +258,22 @@ def soil_pile(radius: float, height: float, rng: np.random.Generator, rings: int
     z[-1] = -0.1
     top = np.column_stack([(r * np.cos(a)).ravel(), (r * np.sin(a)).ravel(), z.ravel()])
     v = np.concatenate([[[0.0, 0.0, height]], top, [[0.0, 0.0, -0.1]]])
-    apex, bottom = 0, len(v) - 1
+    return Mesh(v, closed_ring_faces(rings, segments), 0, True)
+
+
+def closed_ring_faces(rings: int, segments: int) -> np.ndarray:
+    """Triangles of a closed lump whose vertices are a top apex (0), `rings` rings of `segments` from the
+    top down, and a bottom point (last): a fan at each end, quads split in two between the rings."""
+    bottom = 1 + rings * segments
     i = np.arange(segments)
     j = (i + 1) % segments
-    faces = [np.stack([np.full(segments, apex), 1 + i, 1 + j], 1)]
+    faces = [np.stack([np.zeros(segments, dtype=i.dtype), 1 + i, 1 + j], 1)]
     for ring in range(rings - 1):
         a0, a1 = 1 + ring * segments, 1 + (ring + 1) * segments
         faces += [np.stack([a0 + i, a1 + i, a1 + j], 1), np.stack([a0 + i, a1 + j, a0 + j], 1)]
     outer = 1 + (rings - 1) * segments
     faces.append(np.stack([np.full(segments, bottom), outer + j, outer + i], 1))
-    return Mesh(v, np.concatenate(faces), 0, True)
+    return np.concatenate(faces)
 
 
 def fence_run(points: np.ndarray, heights: np.ndarray) -> Mesh:

@@ -74,17 +74,8 @@ def blob(rx: float, ry: float, rz: float, rng: np.random.Generator, rough: float
                          (rz * noise * np.cos(t)).ravel()])  # fmt: skip
     v = np.concatenate([[[0.0, 0.0, rz]], v, [[0.0, 0.0, -rz]]])
     v[:, 2] = np.maximum(v[:, 2], -0.55 * rz)  # a flatter underside, as a rock lies
-    n = rings - 1
-    i = np.arange(segments)
-    j = (i + 1) % segments
-    faces = [np.stack([np.zeros(segments, int), 1 + i, 1 + j], 1)]
-    for r in range(n - 1):
-        a, b = 1 + r * segments, 1 + (r + 1) * segments
-        faces += [np.stack([a + i, b + i, b + j], 1), np.stack([a + i, b + j, a + j], 1)]
-    last, bottom = 1 + (n - 1) * segments, len(v) - 1
-    faces.append(np.stack([np.full(segments, bottom), last + j, last + i], 1))
     v[:, 2] -= v[:, 2].min() + sink * (v[:, 2].max() - v[:, 2].min())
-    return geo.Mesh(v, np.concatenate(faces), 0, True)
+    return geo.Mesh(v, geo.closed_ring_faces(rings - 1, segments), 0, True)
 
 
 def _culverts(n: int, d: float, length: float, stacked: bool, rng: np.random.Generator) -> geo.Mesh:
