@@ -30,7 +30,8 @@ CASES = [
     ("plywood", (0.02, 0.6, 0.4), (1.5, 0.7, 0.24, "as tall as wide")),
     ("pvc_pipe", (0.19, 3.9, 0.26), (0.15, 0.6, 0.5, "long and thin")),
     ("pvc_pipe", (0.32, 4.54, 0.47), (0.9, 4.0, 0.8, "tall")),
-    ("metal_pipe", (0.18, 2.99, 0.20), (0.35, 2.0, 0.12, "as tall as wide")),
+    ("metal_pipe", (0.18, 2.99, 0.20), (0.60, 2.0, 0.12, "as tall as wide")),
+    ("metal_pipe", (0.43, 3.0, 0.14), (0.2, 0.35, 0.3, "long and thin")),  # calibration site a's thin pipe
     ("metal_girder", (0.33, 5.72, 0.38), (0.13, 0.98, 0.48, "long and thin")),
     ("metal_girder", (0.25, 6.0, 0.2), (0.03, 3.0, 0.2, "tall")),
 ]
@@ -69,7 +70,7 @@ def test_an_object_at_the_edge_of_the_survey_keeps_its_plan_lower_bounds_off_but
     assert "tall" in assess(Measured("portable_toilet", 1.1, 1.2, 1.0, may_be_truncated=True), CLASSES)
 
 
-def test_evidence_across_views():
+def test_evidence_across_views(tmp_path):
     fine = Measured("plywood", 0.3, 2.4, 1.2, mean_confidence=0.9, mean_views=8)
     assert assess(fine, CLASSES) == ""
     outvoted = Measured("plywood", 0.3, 2.4, 1.2, mean_confidence=0.42, mean_views=8)
@@ -78,8 +79,14 @@ def test_evidence_across_views():
     assert "seen by 1.0 photos" in assess(seen_once, CLASSES)
     within_noise = Measured("plywood", 0.3, 2.4, 1.2, volume_m3=0.01, volume_err_m3=0.02)
     assert "not measurably above the ground" in assess(within_noise, CLASSES)
+    # Not in the shipped table (a real stack in a noisy cloud was as rough as a boulder): a survey's own
+    # table may set it, and then it counts.
     rough = Measured("plywood", 0.33, 0.71, 0.69, top_roughness_m=0.051)
-    assert "rough" in assess(rough, CLASSES)
+    assert assess(rough, CLASSES) == ""
+    table = (ROOT / "core" / "data" / "classes.toml").read_text().replace(
+        "min_top_fill = 0.35\n", "min_top_fill = 0.35\nmax_top_roughness_m = 0.035\n")
+    (tmp_path / "rough.toml").write_text(table)
+    assert "rough (5.1 cm about a plane)" in assess(rough, load_classes(tmp_path / "rough.toml"))
     domed = Measured("plywood", 0.16, 1.6, 1.37, mean_height_m=0.023)
     assert "flat top" in assess(domed, CLASSES)
 
