@@ -59,7 +59,10 @@ MIN_LENGTHS = 3.0  # a rod is at least this many section widths long, else its s
 POOR_FIT_NOISES = 2.0
 POOR_FIT_FLOOR_M = 0.005
 MAX_OUTLIER_SHARE = 0.15
-MAX_GRID_RATIO = 1.6
+# The fit corrects the grid's outline bias (up to +20 % on the test clouds) but does not overrule it by
+# more: on the 16-photo tiny test site's stereo cloud a 6 in pipe fitted 1.44 times the grid (+68 %
+# against the truth) and a bundle of 4 in pipes 0.66 times it (-30 %), where the grid was +18 and +5 %.
+MAX_GRID_RATIO = 1.3
 MAX_NOISE_SHARE = 0.5  # noise at most this share of a pipe's radius, or of a flange's sigma across, or ...
 METHODS = ("grid", "cylinder", "rectangle", "outline")
 
