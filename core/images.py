@@ -133,34 +133,35 @@ def _capture_time(sub: object) -> str | None:
     return f"{stamp}.{fraction}" if fraction.isdigit() else stamp
 
 
-def decode_rgb(path: Path) -> np.ndarray:
-    """A photo's pixels as stored (no turn by its EXIF orientation: COLMAP's cameras are in the stored
-    grid), decoded in full, as uint8 H x W x 3. The one reader of photos: a truncated or corrupt file
-    raises ValueError here, as it does in read_image_info, instead of reading as grey."""
+def _decoded(path: Path):  # noqa: ANN202 (a PIL image; PIL is imported lazily)
+    """The photo decoded in full, so that a truncated or corrupt file raises ValueError here: the one
+    reading of photos behind both read_image_info (reconstruct) and decode_rgb (segment)."""
     from PIL import Image, UnidentifiedImageError
 
     try:
         with Image.open(path) as im:
-            im.load()
-            return np.asarray(im.convert("RGB"))
+            im.load()  # a full decode: truncated data raises here
+            return im
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
         raise ValueError(f"not a readable image ({exc})") from None
+
+
+def decode_rgb(path: Path) -> np.ndarray:
+    """A photo's pixels as stored (no turn by its EXIF orientation: COLMAP's cameras are in the stored
+    grid), as uint8 H x W x 3; ValueError for a file read_image_info rejects as unreadable."""
+    return np.asarray(_decoded(path).convert("RGB"))
 
 
 def read_image_info(path: Path, name: str) -> ImageInfo:
     """Decode one image fully and read its EXIF; raises ValueError with the reason if unusable."""
-    from PIL import ExifTags, Image, UnidentifiedImageError
+    from PIL import ExifTags
 
     data = path.read_bytes()
     if not data:
         raise ValueError("empty file")
-    try:
-        with Image.open(path) as im:
-            im.load()  # a full decode: truncated data raises here
-            width, height = im.size
-            exif = im.getexif()
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
-        raise ValueError(f"not a readable image ({exc})") from None
+    im = _decoded(path)
+    width, height = im.size
+    exif = im.getexif()
     if width < 64 or height < 64:
         raise ValueError(f"too small ({width}x{height})")
     try:
