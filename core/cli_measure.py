@@ -46,12 +46,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def measured_cloud(cloud: PointCloud, result: MeasureResult) -> PointCloud:
+def measured_cloud(cloud: PointCloud, result: MeasureResult, rows: list[dict]) -> PointCloud:
+    """measure's cloud: the input with each point's object and volume, and the digest of `rows`, the
+    table written after it."""
     out = cloud.with_fields(instance=result.instance, volume=result.volume)
     out.meta = {
         "stage": "measure",
         # debris.csv is written after this cloud: a reader can tell it belongs (core/debris_table.py)
-        MEASURE_DIGEST: table_digest(MEASURE_COLUMNS, table_rows(result)),
+        MEASURE_DIGEST: table_digest(MEASURE_COLUMNS, rows),
         **result.summary(),
         "objects": [
             {k: v for k, v in asdict(o).items() if k in OBJECT_EXTRAS} for o in result.objects
@@ -101,8 +103,9 @@ def run(args: argparse.Namespace) -> int:
     for pattern in STALE_AFTER_MEASURE:
         for stale in outdir.glob(pattern):
             stale.unlink()
-    write_ply(outdir / "measured.ply", measured_cloud(cloud, result))
-    write_table(outdir / "debris.csv", list(MEASURE_COLUMNS), table_rows(result))
+    rows = table_rows(result)
+    write_ply(outdir / "measured.ply", measured_cloud(cloud, result, rows))
+    write_table(outdir / "debris.csv", list(MEASURE_COLUMNS), rows)
     for warning in result.warnings:
         print(f"debris-twin measure: warning: {warning}", file=sys.stderr)
     n_debris = int(np.count_nonzero(result.instance > 0))
