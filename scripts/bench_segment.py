@@ -6,7 +6,7 @@
 Times `segment_image` (resize, normalise, network, probabilities back to full size, argmax) on
 synthetic 1600 x 1200 images, reports images per second and the projected time for the seed
 paper's 186 images. Optionally measures false alarms on a real image folder with no debris
-(`--negatives ../shared/data/brighton_beach/images`: the share of pixels labelled as debris), and
+(`--negatives BRIGHTON_BEACH/images`, a folder of photos without debris: the share of pixels labelled as debris), and
 accuracy on held-out synthetic sites (`--sites scenes/demo ...`: IoU per class over all their
 pixels against truth/labels, and the mean over the five debris classes; target >= 0.80).
 """

@@ -1,6 +1,6 @@
 """Cut the ground texture tiles in addon/site/textures/ from the Brighton Beach survey (run by hand).
 
-    .venv/bin/python scripts/cut_textures.py [--source ../shared/data/brighton_beach/images]
+    .venv/bin/python scripts/cut_textures.py --source BRIGHTON_BEACH/images
 
 The source is a real drone survey (DJI Phantom 3, about 40 m above a lakeside park, 18 JPEGs
 downscaled to 1600 x 900, about 5.25 cm a pixel; BSD 2-Clause, copyright (c) 2017 Piero Toffanin,
@@ -44,7 +44,7 @@ repeat a tile mirrored at its true ground size (pixels x 5.25 cm).
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--source", type=Path, default=ROOT.parent / "shared" / "data" / "brighton_beach" / "images")
+    parser.add_argument("--source", type=Path, required=True, help="the Brighton Beach survey's images folder")
     args = parser.parse_args(argv)
     OUT.mkdir(parents=True, exist_ok=True)
     rows = []
