@@ -13,8 +13,8 @@ from pathlib import Path
 
 import bpy
 
-from ..core import plyio, tables
 from ..core.errors import InputError
+from ..core.io import plyio, tables
 from . import cloudprep, nodes, scales
 
 SHAPE_INDEX = {"DISC": 0, "SPHERE": 1}

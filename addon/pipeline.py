@@ -14,8 +14,8 @@ from pathlib import Path
 
 import bpy
 
-from ..core.atomic import atomic_write
 from ..core.errors import InputError
+from ..core.io.atomic import atomic_write
 from . import animate, cloudprep, nodes, scales, scene
 from . import cloud as cloudmod
 from . import render as rendermod

@@ -31,7 +31,7 @@ def _script():
 
 def synthetic_risk(path: Path, n: int, seed: int = 0) -> None:
     """A flat site with ~5 % of its points on 200 debris boxes, with per-category energies."""
-    from debris_twin import plyio
+    from debris_twin.io import plyio
 
     rng = np.random.default_rng(seed)
     side = np.sqrt(n) * 0.08  # 8 cm spacing, a typical dense drone cloud

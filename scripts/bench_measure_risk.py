@@ -20,9 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-from debris_twin.debris_table import read_table
-from debris_twin.plyio import read_ply, write_ply
-from debris_twin.synthetic import GroundPlane, SiteObject, SyntheticSite, sample_site
+from debris_twin.io.debris_table import read_table
+from debris_twin.io.plyio import read_ply, write_ply
+from debris_twin.synth.synthetic import GroundPlane, SiteObject, SyntheticSite, sample_site
 
 FT = 0.3048
 
@@ -77,7 +77,7 @@ def main() -> None:
     write_ply(work / "labelled.ply", cloud)
     print(f"site {xmax - xmin:.0f} x {ymax - ymin:.0f} m, {len(cloud):,} points at {spacing * 100:.1f} cm, "
           f"{len(site.objects)} objects")  # fmt: skip
-    cli = [sys.executable, "-m", "debris_twin.cli"]
+    cli = [sys.executable, "-m", "debris_twin.cli.main"]
     t_measure, mem_measure = run_timed([*cli, "measure", str(work / "labelled.ply"), "-o", str(work / "out")])
     t_risk, mem_risk = run_timed([*cli, "risk", str(work / "out")])
     print(f"measure: {t_measure:.2f} s, peak {mem_measure:.0f} MiB")

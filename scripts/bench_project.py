@@ -76,7 +76,7 @@ def build_site(sc: ModuleType, seed: int = 7) -> object:
 
 def build_views(camera: object) -> list:
     """132 nadir views at 40 m (12 x 11 grid) and 54 oblique ones on a ring, 186 in all."""
-    from debris_twin.cameras import View, look_at
+    from debris_twin.io.cameras import View, look_at
 
     views = []
     for x in np.linspace(-44, 44, 12):
@@ -95,8 +95,8 @@ def prepare(workdir: Path, rebuild: bool) -> None:
     from PIL import Image
     from tqdm import tqdm
 
-    from debris_twin.cameras import Camera, write_model
-    from debris_twin.plyio import PointCloud, make_points, write_ply
+    from debris_twin.io.cameras import Camera, write_model
+    from debris_twin.io.plyio import PointCloud, make_points, write_ply
 
     stamp = workdir / "site.json"
     if stamp.is_file() and not rebuild:
@@ -130,7 +130,7 @@ def main() -> int:
     prepare(args.workdir, args.rebuild)
     out = args.workdir / f"labelled_{args.occlusion}.ply"
     command = [
-        sys.executable, "-m", "debris_twin.cli", "project", str(args.workdir / "cloud.ply"),
+        sys.executable, "-m", "debris_twin.cli.main", "project", str(args.workdir / "cloud.ply"),
         "--model", str(args.workdir / "sparse"), "--labels", str(args.workdir / "labels"),
         "-o", str(out), "--occlusion", args.occlusion,
     ]  # fmt: skip
@@ -141,7 +141,7 @@ def main() -> int:
     if done.returncode:
         print(done.stderr, file=sys.stderr)
         return done.returncode
-    from debris_twin.plyio import read_ply
+    from debris_twin.io.plyio import read_ply
 
     cloud = read_ply(out)
     right = cloud.points["class"] == cloud.points["truth_class"]

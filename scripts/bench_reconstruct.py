@@ -23,10 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
-from debris_twin.cloudcompare import compare_clouds, to_epsg
-from debris_twin.georef import LocalFrame
-from debris_twin.plyio import PointCloud, read_ply
-from debris_twin.reconstruct import ReconstructOptions, reconstruct, with_options
+from debris_twin.geo.georef import LocalFrame
+from debris_twin.io.plyio import PointCloud, read_ply
+from debris_twin.stages.reconstruct import ReconstructOptions, reconstruct, with_options
+from debris_twin.synth.cloudcompare import compare_clouds, to_epsg
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -41,7 +41,7 @@ def _default_data() -> Path:
 def _common_frame(path: Path, cloud: PointCloud) -> tuple[np.ndarray, np.ndarray]:
     """Reference and our points in one frame: the reference's UTM zone, or its local ENU frame."""
     if path.suffix.lower() in (".las", ".laz"):
-        from debris_twin.lasio import las_to_cloud
+        from debris_twin.io.lasio import las_to_cloud
 
         ref = las_to_cloud(path)
     else:

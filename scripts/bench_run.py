@@ -23,9 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
-from debris_twin.cli import main as cli
+from debris_twin.cli.main import main as cli
 from debris_twin.errors import InputError
-from debris_twin.site_spec import site_render_complete
+from debris_twin.synth.site_spec import site_render_complete
 
 ROOT = Path(__file__).resolve().parents[1]
 # The seed paper's timings on a GTX 1080 Ti, minutes (its case study, 186 images).

@@ -20,8 +20,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from debris_twin.segment import DEFAULT_MODEL, iou_per_class, list_images, load_segmenter, read_rgb, segment_image
-from debris_twin.tables import load_classes
+from debris_twin.io.tables import load_classes
+from debris_twin.stages.segment import (
+    DEFAULT_MODEL,
+    iou_per_class,
+    list_images,
+    load_segmenter,
+    read_rgb,
+    segment_image,
+)
 
 
 def main() -> None:

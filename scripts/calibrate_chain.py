@@ -56,13 +56,13 @@ import numpy as np
 import onnx
 from tqdm import tqdm
 
-from debris_twin.atomic import atomic_write
-from debris_twin.cli import main as cli
+from debris_twin.cli.main import main as cli
 from debris_twin.errors import DebrisTwinError
-from debris_twin.georef import ground_sample
-from debris_twin.segment import load_segmenter
-from debris_twin.site_spec import rendered_site_identity
-from debris_twin.tables import load_classes
+from debris_twin.geo.georef import ground_sample
+from debris_twin.io.atomic import atomic_write
+from debris_twin.io.tables import load_classes
+from debris_twin.stages.segment import load_segmenter
+from debris_twin.synth.site_spec import rendered_site_identity
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import calibrate_segmenter  # noqa: E402

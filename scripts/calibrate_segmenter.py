@@ -26,7 +26,8 @@ import onnx
 from onnx import helper, numpy_helper
 from tqdm import tqdm
 
-from debris_twin.segment import (
+from debris_twin.io.tables import load_classes
+from debris_twin.stages.segment import (
     METADATA_KEY,
     fit_logit_bias,
     iou_per_class,
@@ -35,7 +36,6 @@ from debris_twin.segment import (
     read_rgb,
     segment_image,
 )
-from debris_twin.tables import load_classes
 
 
 def held_out_images(sites: list[Path]) -> list[tuple[Path, Path]]:

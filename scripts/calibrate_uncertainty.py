@@ -18,7 +18,7 @@ which 95 % of the objects of --min-volume or more are within two sigmas (one gro
 every other object's error, as a root mean square of one would). The --check
 sites are only judged at the fitted k: the shares of their objects within one and two sigma (0.68
 and 0.95 for honest errors). Nothing in the repository changes; put the k into
-`debris_twin.measure.OUTLINE_SIGMA_SPACINGS` by hand, with the figures, when it should ship.
+`debris_twin.stages.measure.OUTLINE_SIGMA_SPACINGS` by hand, with the figures, when it should ship.
 """
 
 from __future__ import annotations
@@ -32,11 +32,11 @@ from pathlib import Path
 
 import numpy as np
 
-from debris_twin.atomic import atomic_write
-from debris_twin.cli import main as cli
-from debris_twin.evaluate import evaluate
-from debris_twin.measure import debris_spacing
-from debris_twin.plyio import read_ply
+from debris_twin.cli.main import main as cli
+from debris_twin.io.atomic import atomic_write
+from debris_twin.io.plyio import read_ply
+from debris_twin.stages.measure import debris_spacing
+from debris_twin.synth.evaluate import evaluate
 
 LINKED = ("labelled.ply", "sparse", "reconstruction.json")
 

@@ -12,9 +12,9 @@ import argparse
 import csv
 from pathlib import Path
 
-from debris_twin.plyio import write_ply
-from debris_twin.synthetic import demo_site, sample_site
-from debris_twin.tables import load_classes
+from debris_twin.io.plyio import write_ply
+from debris_twin.io.tables import load_classes
+from debris_twin.synth.synthetic import demo_site, sample_site
 
 
 def main() -> None:

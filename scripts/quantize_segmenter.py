@@ -28,7 +28,8 @@ import onnx
 from onnx import helper
 from tqdm import tqdm
 
-from debris_twin.segment import (
+from debris_twin.io.tables import load_classes
+from debris_twin.stages.segment import (
     METADATA_KEY,
     Segmenter,
     list_images,
@@ -37,8 +38,7 @@ from debris_twin.segment import (
     read_rgb,
     segment_image,
 )
-from debris_twin.site_spec import rendered_site_identity
-from debris_twin.tables import load_classes
+from debris_twin.synth.site_spec import rendered_site_identity
 
 OFFSET_NODE = "class_prior_correction"
 

@@ -32,9 +32,9 @@ import torch
 from torch.nn import functional as F  # noqa: N812
 
 try:
-    from debris_twin.segment import METADATA_KEY, iou_per_class
+    from debris_twin.io.tables import load_classes
     from debris_twin.segnet import SegNet
-    from debris_twin.tables import load_classes
+    from debris_twin.stages.segment import METADATA_KEY, iou_per_class
 except ImportError:  # run from a checkout without the package installed
     raise SystemExit("install the project first: pip install -e '.[train]'") from None
 

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from debris_twin.synthetic import GroundPlane, SiteObject, SyntheticSite, sample_site
+from debris_twin.synth.synthetic import GroundPlane, SiteObject, SyntheticSite, sample_site
 
 FT = 0.3048
 

@@ -24,7 +24,7 @@ from bpy_extras.object_utils import world_to_camera_view  # noqa: E402
 from mathutils import Vector  # noqa: E402
 from PIL import Image  # noqa: E402
 
-from debris_twin import plyio, tables  # noqa: E402
+from debris_twin.io import plyio, tables  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 SCRIPT = ROOT / "scripts" / "render_heatmaps.py"
@@ -50,6 +50,7 @@ framing = _mod("addon.framing")
 animate = _mod("addon.animate")
 rendermod = _mod("addon.render")
 colmap_cameras = _mod("addon.colmap_cameras")
+render_cli = _mod("addon.render_cli")
 InputError = _mod("core.errors").InputError
 
 CLASSES = tables.load_classes()
@@ -523,7 +524,7 @@ def test_script_reads_arguments_after_double_dash():
     argv = ["blender", "-b", "-P", "scripts/render_heatmaps.py", "--", "risk.ply", "-o", "out"]
     assert render_script.script_args(argv) == ["risk.ply", "-o", "out"]
     assert render_script.script_args(["render_heatmaps.py", "risk.ply"]) == ["risk.ply"]
-    args = render_script.build_parser().parse_args(["r.ply", "-o", "o", "--resolution", "320x240"])
+    args = render_cli.build_parser().parse_args(["r.ply", "-o", "o", "--resolution", "320x240"])
     assert args.resolution == (320, 240) and args.engine == "cycles" and args.device == "cpu"
 
 
@@ -537,7 +538,7 @@ def test_extension_builds_validates_and_installs(tmp_path, site):
     import zipfile
 
     names = zipfile.ZipFile(zip_path).namelist()
-    assert "addon/ui.py" in names and "core/plyio.py" in names and "wheels/plyfile-1.1.3-py3-none-any.whl" in names
+    assert "addon/ui.py" in names and "core/io/plyio.py" in names and "wheels/plyfile-1.1.3-py3-none-any.whl" in names
     assert not [n for n in names if n.startswith(("tests/", ".venv/", "scenes/"))]
     probe = f"""
 import bpy, json, sys

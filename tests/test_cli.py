@@ -6,8 +6,8 @@ import sys
 import numpy as np
 import pytest
 
-from debris_twin.cli import main
-from debris_twin.plyio import PointCloud, make_points, write_ply
+from debris_twin.cli.main import main
+from debris_twin.io.plyio import PointCloud, make_points, write_ply
 from sites import standard_site
 
 
@@ -107,7 +107,7 @@ def test_bad_class_table_option(tmp_path, capsys, good_cloud):
 
 def test_console_script_help():
     for command in ([], ["measure"], ["risk"]):
-        done = subprocess.run([sys.executable, "-m", "debris_twin.cli", *command, "--help"], capture_output=True,
+        done = subprocess.run([sys.executable, "-m", "debris_twin.cli.main", *command, "--help"], capture_output=True,
                               text=True, check=False)  # fmt: skip
         assert done.returncode == 0
         assert "usage: debris-twin" in done.stdout

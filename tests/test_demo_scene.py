@@ -7,9 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
-from debris_twin.measure import measure_cloud
-from debris_twin.plyio import read_ply
-from debris_twin.tables import load_classes
+from debris_twin.io.plyio import read_ply
+from debris_twin.io.tables import load_classes
+from debris_twin.stages.measure import measure_cloud
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO = ROOT / "scenes" / "demo_labelled.ply"

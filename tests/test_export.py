@@ -6,13 +6,13 @@ import laspy
 import numpy as np
 import pytest
 
-from debris_twin.cli import main
-from debris_twin.debris_table import read_table
-from debris_twin.export import FAST_UTM_MIN_POINTS, to_lon_lat, to_utm, write_geojson, write_las
-from debris_twin.georef import LocalFrame, utm_from_geodetic
-from debris_twin.plyio import GeoOrigin, PointCloud, read_ply, write_ply
-from debris_twin.synthetic import GroundPlane, SiteObject, SyntheticSite, sample_site
-from debris_twin.tables import load_classes
+from debris_twin.cli.main import main
+from debris_twin.geo.georef import LocalFrame, utm_from_geodetic
+from debris_twin.io.debris_table import read_table
+from debris_twin.io.plyio import GeoOrigin, PointCloud, read_ply, write_ply
+from debris_twin.io.tables import load_classes
+from debris_twin.stages.export import FAST_UTM_MIN_POINTS, to_lon_lat, to_utm, write_geojson, write_las
+from debris_twin.synth.synthetic import GroundPlane, SiteObject, SyntheticSite, sample_site
 from sites import FT
 
 CLASSES = load_classes()
@@ -97,7 +97,7 @@ def test_export_needs_a_georeference(tmp_path, risk_dir):
 
 @pytest.mark.parametrize("size_m, fast", [(400.0, True), (20000.0, False)])
 def test_utm_of_a_large_cloud_equals_the_exact_transform(size_m, fast, monkeypatch):
-    import debris_twin.export as export
+    import debris_twin.stages.export as export
 
     rng = np.random.default_rng(5)
     n = FAST_UTM_MIN_POINTS + 1000

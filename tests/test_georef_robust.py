@@ -18,11 +18,11 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from debris_twin.georef import Similarity, ransac_similarity
-from debris_twin.georef_fit import capture_order, fit_gps, fit_info, level_from_photos, trust
-from debris_twin.images import ImageInfo, focal_px_from_exif, read_image_info
-from debris_twin.reconstruct import focal_prior_source
-from debris_twin.site_spec import load_spec, parse_spec
+from debris_twin.geo.georef import Similarity, ransac_similarity
+from debris_twin.geo.georef_fit import capture_order, fit_gps, fit_info, level_from_photos, trust
+from debris_twin.io.images import ImageInfo, focal_px_from_exif, read_image_info
+from debris_twin.stages.reconstruct import focal_prior_source
+from debris_twin.synth.site_spec import load_spec, parse_spec
 from sites import site_module
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -233,7 +233,7 @@ DEMO = SCENES / "demo"
 
 
 def _demo_geo_txt(path: Path, horizontal: float, vertical: float, drift: float, seed: int) -> None:
-    from debris_twin import exif
+    from debris_twin.io import exif
 
     record = json.loads((DEMO / "truth" / "site.json").read_text())
     o = record["geo_origin"]
@@ -246,8 +246,8 @@ def _demo_geo_txt(path: Path, horizontal: float, vertical: float, drift: float, 
 
 def _against_truth(work: Path, geo) -> tuple[float, float, np.ndarray]:
     """(tilt in degrees, scale, horizontal camera centre errors in m) of a reconstruction against the truth."""
-    from debris_twin.cameras import read_model
-    from debris_twin.georef import LocalFrame, umeyama
+    from debris_twin.geo.georef import LocalFrame, umeyama
+    from debris_twin.io.cameras import read_model
 
     record = json.loads((DEMO / "truth" / "site.json").read_text())
     truth = {s["name"]: np.array(s["center_m"]) for s in record["shots"]}
@@ -266,9 +266,9 @@ def test_demo_with_a_drifting_gps_end_to_end(tmp_path, capsys):
     this one by 53 degrees and made it 36 % large; measured here, 0.3 degrees and 0.8 % (0.9 % sigma)."""
     import shutil
 
-    from debris_twin.cli import main
-    from debris_twin.plyio import GeoOrigin
-    from debris_twin.reconstruct import ReconstructOptions, reconstruct, with_options
+    from debris_twin.cli.main import main
+    from debris_twin.io.plyio import GeoOrigin
+    from debris_twin.stages.reconstruct import ReconstructOptions, reconstruct, with_options
 
     _demo_geo_txt(tmp_path / "drift.txt", 0.5, 0.75, 100.0, 1)
     work = tmp_path / "work"
@@ -302,7 +302,7 @@ def test_demo_with_a_drifting_gps_end_to_end(tmp_path, capsys):
 def test_report_gives_the_fit_and_says_when_it_cannot_be_trusted(tmp_path):
     import shutil
 
-    from debris_twin.cli import main
+    from debris_twin.cli.main import main
 
     shutil.copy(SCENES / "demo_labelled.ply", tmp_path / "c.ply")
     out = tmp_path / "out"
@@ -327,7 +327,7 @@ def test_report_gives_the_fit_and_says_when_it_cannot_be_trusted(tmp_path):
 
 @pytest.mark.skipif(not (DEMO / "images").is_dir(), reason="scenes/demo is not rendered here")
 def test_run_passes_strict_georef_on(tmp_path, monkeypatch):
-    import debris_twin.cli as cli
+    import debris_twin.cli.main as cli
 
     calls = []
     monkeypatch.setattr(cli, "main", lambda argv: calls.append(list(argv)) or 0)

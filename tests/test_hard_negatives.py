@@ -16,7 +16,7 @@ import pytest
 from PIL import Image
 
 from debris_twin.errors import InputError
-from debris_twin.site_spec import load_spec, parse_spec
+from debris_twin.synth.site_spec import load_spec, parse_spec
 from sites import site_module
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -287,7 +287,7 @@ def test_the_ground_texture_is_a_spec_key_that_leaves_old_digests_alone():
 
 def test_camera_effects_on_a_flat_grey_photo():
     effects = _effects()
-    from debris_twin.site_extras import CameraEffects
+    from debris_twin.synth.site_extras import CameraEffects
 
     grey = np.full((120, 160, 3), 0.5)
     rng = np.random.default_rng(0)

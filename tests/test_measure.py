@@ -5,10 +5,10 @@ import re
 import numpy as np
 import pytest
 
-from debris_twin.measure import MeasureParams, measure_cloud
-from debris_twin.plyio import PointCloud
-from debris_twin.synthetic import GroundPlane, SiteObject, SyntheticSite, sample_site
-from debris_twin.tables import load_classes
+from debris_twin.io.plyio import PointCloud
+from debris_twin.io.tables import load_classes
+from debris_twin.stages.measure import MeasureParams, measure_cloud
+from debris_twin.synth.synthetic import GroundPlane, SiteObject, SyntheticSite, sample_site
 from sites import FT, standard_site, tolerance, truth_of
 
 CLASSES = load_classes()
@@ -137,8 +137,8 @@ def test_an_object_cut_by_the_edge_of_the_cloud_is_warned_of(tmp_path):
     assert obj.unsurveyed_share == pytest.approx(int(near[3]) / 100, abs=0.006)
     assert all(o.unsurveyed_share < 0.07 for o in result.objects if o is not obj)  # the girder beside the cut: 0.06
     # The report marks that object in the list, and no other.
-    from debris_twin.cli import main
-    from debris_twin.plyio import GeoOrigin, write_ply
+    from debris_twin.cli.main import main
+    from debris_twin.io.plyio import GeoOrigin, write_ply
 
     write_ply(tmp_path / "cut.ply", PointCloud(cut.points, GeoOrigin(25.76, -80.19, 2.0)))
     out = tmp_path / "out"
@@ -302,8 +302,8 @@ def test_a_grid_about_as_fine_as_the_points_is_warned_of_and_the_report_says_so(
     its 2.14 m3 stack measures 1.77. The measurement must say so where the report's readers see it."""
     from pathlib import Path
 
-    from debris_twin.cli import main
-    from debris_twin.plyio import read_ply
+    from debris_twin.cli.main import main
+    from debris_twin.io.plyio import read_ply
 
     demo = Path(__file__).resolve().parents[1] / "scenes" / "demo_labelled.ply"
     cloud = read_ply(demo)

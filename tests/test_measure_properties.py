@@ -7,10 +7,10 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from debris_twin.measure import measure_cloud
-from debris_twin.plyio import PointCloud
-from debris_twin.synthetic import GroundPlane, SiteObject, SyntheticSite, sample_site
-from debris_twin.tables import load_classes
+from debris_twin.io.plyio import PointCloud
+from debris_twin.io.tables import load_classes
+from debris_twin.stages.measure import measure_cloud
+from debris_twin.synth.synthetic import GroundPlane, SiteObject, SyntheticSite, sample_site
 from sites import FT
 
 CLASSES = load_classes()

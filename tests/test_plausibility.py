@@ -10,13 +10,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from debris_twin.cli import main
+from debris_twin.cli.main import main
 from debris_twin.errors import InputError
-from debris_twin.plausibility import Measured, assess, envelope_reasons
-from debris_twin.plyio import GeoOrigin, read_ply, write_ply
-from debris_twin.site_spec import load_spec
-from debris_twin.synthetic import SiteObject, SyntheticSite, sample_site
-from debris_twin.tables import load_classes
+from debris_twin.io.plyio import GeoOrigin, read_ply, write_ply
+from debris_twin.io.tables import load_classes
+from debris_twin.stages.plausibility import Measured, assess, envelope_reasons
+from debris_twin.synth.site_spec import load_spec
+from debris_twin.synth.synthetic import SiteObject, SyntheticSite, sample_site
 from sites import site_module
 
 CLASSES = load_classes()

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from debris_twin.errors import InputError
-from debris_twin.plyio import GeoOrigin, PointCloud, make_points, read_ply, write_ply
+from debris_twin.io.plyio import GeoOrigin, PointCloud, make_points, read_ply, write_ply
 
 
 def _cloud(n=500, seed=0):

@@ -15,11 +15,11 @@ import pycolmap
 import pytest
 from PIL import Image
 
-from debris_twin import cli
-from debris_twin.cameras import Camera, View, read_model, write_model
+from debris_twin.cli import main as cli
 from debris_twin.errors import InputError
-from debris_twin.plyio import GeoOrigin, PointCloud, make_points, read_ply, write_ply
-from debris_twin.project import project_cloud, project_labels, read_depth_map
+from debris_twin.io.cameras import Camera, View, read_model, write_model
+from debris_twin.io.plyio import GeoOrigin, PointCloud, make_points, read_ply, write_ply
+from debris_twin.stages.project import project_cloud, project_labels, read_depth_map
 
 
 def _load_scene():
@@ -151,7 +151,7 @@ def test_patch_size_follows_point_density(site):
 
 @pytest.mark.parametrize("camera", [PINHOLE, OPENCV], ids=["pinhole", "opencv"])
 def test_frustum_culling_of_point_columns_drops_no_point_in_view(site, camera, monkeypatch):
-    from debris_twin import project
+    from debris_twin.stages import project
 
     monkeypatch.setattr(project, "TILE_POINTS", 200)  # a fine grid: many columns at the image edges
     cloud = project._TiledCloud(site.xyz)

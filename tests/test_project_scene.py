@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from debris_twin.cameras import Camera, View, look_at
+from debris_twin.io.cameras import Camera, View, look_at
 
 
 @dataclass(frozen=True)

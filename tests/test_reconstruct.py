@@ -16,15 +16,15 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from debris_twin import cli
-from debris_twin.cloudcompare import compare_clouds, to_epsg
+from debris_twin.cli import main as cli
 from debris_twin.errors import InputError
-from debris_twin.georef import LocalFrame, utm_from_geodetic
-from debris_twin.images import scan_images
-from debris_twin.mvs import read_colmap_array
-from debris_twin.plyio import PointCloud, read_ply, write_ply
-from debris_twin.project import read_depth_map
-from debris_twin.reconstruct import ReconstructOptions, focal_prior, reconstruct, with_options
+from debris_twin.geo.georef import LocalFrame, utm_from_geodetic
+from debris_twin.io.images import scan_images
+from debris_twin.io.plyio import PointCloud, read_ply, write_ply
+from debris_twin.stages.mvs import read_colmap_array
+from debris_twin.stages.project import read_depth_map
+from debris_twin.stages.reconstruct import ReconstructOptions, focal_prior, reconstruct, with_options
+from debris_twin.synth.cloudcompare import compare_clouds, to_epsg
 from sites import brighton_beach
 
 BRIGHTON = brighton_beach()
@@ -65,7 +65,7 @@ def test_every_image_registered_and_broken_files_listed(survey):
 
 def test_camera_centres_match_gps_and_scale(survey):
     images, work, result = survey
-    from debris_twin.cameras import read_model
+    from debris_twin.io.cameras import read_model
 
     views = {v.name: v for v in read_model(work / "sparse")}
     infos = {im.name: im for im in scan_images(images)[0]}
@@ -109,7 +109,7 @@ def test_fused_cloud_format_and_depth_maps(survey):
     z = cloud.xyz[:, 2]
     # Cameras fly about 40 m above the park; almost every point is ground, cars, low vegetation.
     assert -45 < np.median(z) < -35
-    from debris_twin.cameras import read_model
+    from debris_twin.io.cameras import read_model
 
     for view in read_model(work / "dense" / "sparse"):
         depth = read_depth_map(work / "dense" / "depth_maps" / f"{view.name}.geometric.bin")
@@ -125,7 +125,7 @@ def test_fused_cloud_format_and_depth_maps(survey):
 
 def test_dense_cloud_against_opendronemap(survey):
     pytest.importorskip("laspy")
-    from debris_twin.lasio import las_to_cloud
+    from debris_twin.io.lasio import las_to_cloud
 
     _, work, result = survey
     ref = las_to_cloud(BRIGHTON / "model.laz")
@@ -174,9 +174,9 @@ def test_rerun_skips_unchanged_stages(survey):
 
 def test_fusion_of_empty_depth_maps_is_an_error(survey, tmp_path):
     from debris_twin.errors import DebrisTwinError
-    from debris_twin.georef import Similarity
-    from debris_twin.mvs import write_colmap_array
-    from debris_twin.reconstruct import _fuse
+    from debris_twin.geo.georef import Similarity
+    from debris_twin.stages.mvs import write_colmap_array
+    from debris_twin.stages.reconstruct import _fuse
 
     _, work, _ = survey
     dense = tmp_path / "dense"
@@ -221,7 +221,7 @@ def test_control_points_override_gps(survey, tmp_path):
     g = result.report["georef"]
     assert g["source"] == "gcp" and all(p["inlier"] for p in g["points"].values())
     assert g["rms_m"] < 0.05
-    from debris_twin.cameras import read_model
+    from debris_twin.io.cameras import read_model
 
     old = {v.name: v.center for v in read_model(work / "sparse")}
     new_frame = LocalFrame.from_geo_origin(result.geo)
@@ -232,7 +232,7 @@ def test_control_points_override_gps(survey, tmp_path):
 
 
 def json_geo(work: Path):
-    from debris_twin.plyio import GeoOrigin
+    from debris_twin.io.plyio import GeoOrigin
 
     return GeoOrigin(**json.loads((work / "sparse" / "geo_origin.json").read_text())["geo"])
 
@@ -264,7 +264,7 @@ def test_import_reconstruction_georeferences_a_model(survey, tmp_path):
 def test_an_import_that_fails_on_the_way_leaves_the_previous_one_whole(survey, tmp_path, monkeypatch, capsys):
     """The model used to be put in place before the cloud was written: a full disk then left a new model
     beside the old cloud, in another frame."""
-    import debris_twin.importer
+    import debris_twin.stages.importer
 
     images, work, _ = survey
     out = tmp_path / "imp"
@@ -283,7 +283,7 @@ def test_an_import_that_fails_on_the_way_leaves_the_previous_one_whole(survey, t
         raise OSError(28, "No space left on device")
 
     with monkeypatch.context() as patch:
-        patch.setattr(debris_twin.importer, "write_ply", full_disk)
+        patch.setattr(debris_twin.stages.importer, "write_ply", full_disk)
         assert _main(second) != 0
     assert "error: disk full (outputs written before are kept)" in capsys.readouterr().err
     assert written() == before
@@ -294,7 +294,7 @@ def test_an_import_that_fails_on_the_way_leaves_the_previous_one_whole(survey, t
 
 
 def _centres(model: Path) -> dict[str, np.ndarray]:
-    from debris_twin.cameras import read_model
+    from debris_twin.io.cameras import read_model
 
     return {v.name: v.center for v in read_model(model)}
 
@@ -304,7 +304,7 @@ def test_import_places_a_cloud_in_the_models_frame_with_the_model(survey, tmp_pa
     by the photos' GPS: the cloud must land where reconstruct put the same points."""
     import laspy
 
-    from debris_twin.georef import umeyama
+    from debris_twin.geo.georef import umeyama
 
     images, work, result = survey
     sfm, aligned = _centres(work / "sfm"), _centres(work / "sparse")
@@ -337,10 +337,10 @@ def test_import_of_a_projected_model_and_cloud_and_of_a_cloud_in_another_frame(s
     """An OpenDroneMap/Metashape-style export: model and LAZ in UTM 15N (the LAZ names its CRS). The same LAZ
     beside the SfM model, which is in a frame of its own, is refused: labelled through cameras that do not
     see it, every point would get a wrong class."""
-    from debris_twin.export import write_las
-    from debris_twin.georef import umeyama
-    from debris_twin.lasio import read_las
-    from debris_twin.tables import load_classes
+    from debris_twin.geo.georef import umeyama
+    from debris_twin.io.lasio import read_las
+    from debris_twin.io.tables import load_classes
+    from debris_twin.stages.export import write_las
 
     images, work, result = survey
     ours = read_ply(work / "dense" / "fused.ply")
@@ -400,8 +400,8 @@ def no_gps(tmp_path_factory):
 
 
 def test_without_gps_unscaled_and_measure_refuses(no_gps):
-    from debris_twin.measure import validate_labelled
-    from debris_twin.tables import load_classes
+    from debris_twin.io.tables import load_classes
+    from debris_twin.stages.measure import validate_labelled
 
     _, work, result = no_gps
     assert len(result.registered) == 6 and result.unscaled and result.geo is None
@@ -415,7 +415,7 @@ def test_without_gps_unscaled_and_measure_refuses(no_gps):
 
 def test_scale_from_two_points(no_gps):
     images, work, result = no_gps
-    from debris_twin.cameras import read_model
+    from debris_twin.io.cameras import read_model
 
     views = {v.name: v for v in read_model(work / "sparse")}
     a, b = views[SUBSET[0]].center, views[SUBSET[2]].center  # GPS says these are 27.2 m apart
@@ -595,7 +595,7 @@ def test_stereo_workers_that_cannot_start_are_an_error_not_a_hang(survey, tmp_pa
     for path in sorted((dense / "stereo" / "depth_maps").glob("*.photometric.bin"))[:2]:
         path.unlink()
     script = tmp_path / "unguarded.py"
-    script.write_text("from debris_twin.mvs import MvsOptions, run_mvs\n"
+    script.write_text("from debris_twin.stages.mvs import MvsOptions, run_mvs\n"
                       f"run_mvs({str(dense)!r}, MvsOptions(), workers=2)\n")  # fmt: skip
     done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
     assert done.returncode != 0

@@ -16,11 +16,11 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from debris_twin.cameras import read_model
-from debris_twin.georef import LocalFrame, umeyama
-from debris_twin.mvs import read_colmap_array
-from debris_twin.plyio import read_ply
-from debris_twin.reconstruct import ReconstructOptions, reconstruct, with_options
+from debris_twin.geo.georef import LocalFrame, umeyama
+from debris_twin.io.cameras import read_model
+from debris_twin.io.plyio import read_ply
+from debris_twin.stages.mvs import read_colmap_array
+from debris_twin.stages.reconstruct import ReconstructOptions, reconstruct, with_options
 
 SITE = Path(__file__).resolve().parents[1] / "scenes" / "demo"
 GSD = 0.028
@@ -174,8 +174,8 @@ def test_fusion_in_tiles_gives_the_same_cloud(site, tmp_path, monkeypatch):
     as dense and as close to the truth as the fusion in one piece, with no point fused twice. Every view of
     the demo sees most of the site, so the planner would not tile it (no tile would load fewer views); the
     plan is given here, and `plan_fusion_tiles` is tested on its own in test_reconstruct_units."""
-    from debris_twin import reconstruct as rc
-    from debris_twin.georef import Similarity
+    from debris_twin.geo.georef import Similarity
+    from debris_twin.stages import reconstruct as rc
 
     tmp, truth, truth_views, _ = site
     dense = tmp_path / "dense"

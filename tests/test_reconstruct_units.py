@@ -7,9 +7,8 @@ import numpy as np
 import pytest
 from PIL import ExifTags, Image
 
-from debris_twin.cameras import look_at
 from debris_twin.errors import InputError
-from debris_twin.georef import (
+from debris_twin.geo.georef import (
     WGS84_A,
     WGS84_E2,
     LocalFrame,
@@ -26,8 +25,9 @@ from debris_twin.georef import (
     umeyama,
     utm_from_geodetic,
 )
-from debris_twin.images import ImageInfo, read_image_info
-from debris_twin.mvs import (
+from debris_twin.io.cameras import look_at
+from debris_twin.io.images import ImageInfo, read_image_info
+from debris_twin.stages.mvs import (
     DenseView,
     MvsOptions,
     consistency_filter,
@@ -36,8 +36,8 @@ from debris_twin.mvs import (
     sweep_view,
     write_colmap_array,
 )
-from debris_twin.project import read_depth_map
-from debris_twin.reconstruct import ReconstructOptions, choose_dense_size, focal_prior
+from debris_twin.stages.project import read_depth_map
+from debris_twin.stages.reconstruct import ReconstructOptions, choose_dense_size, focal_prior
 
 # --- Geodesy ---------------------------------------------------------------------------------------
 
@@ -353,7 +353,7 @@ def _maps(root):
 
 
 def test_stereo_processes_give_the_same_maps_and_resume(scene, tmp_path, monkeypatch):
-    import debris_twin.mvs as mvs
+    import debris_twin.stages.mvs as mvs
 
     views, images, _ = scene
     # The workspace's views come from its sparse model in the parent process; the workers get them
@@ -395,7 +395,7 @@ def test_options_pycolmap_or_the_dense_size_cannot_use_are_refused(options, mess
 
 
 def test_a_stage_run_again_makes_the_later_stages_run_again(tmp_path):
-    from debris_twin.reconstruct import Stages
+    from debris_twin.stages.reconstruct import Stages
 
     runs: list[str] = []
     out = tmp_path / "out.txt"
@@ -446,7 +446,7 @@ def test_an_imported_cloud_must_lie_on_the_model(move, refused):
 
     import pycolmap
 
-    from debris_twin.importer import check_cloud_on_model
+    from debris_twin.stages.importer import check_cloud_on_model
 
     rng = np.random.default_rng(3)
     gx, gy = np.meshgrid(np.arange(-15, 15, 0.03), np.arange(-12, 12, 0.03))
@@ -474,7 +474,7 @@ def test_an_imported_cloud_must_lie_on_the_model(move, refused):
 
 
 def test_depth_maps_move_into_a_new_frame_and_only_those_of_this_stereo_run(tmp_path):
-    from debris_twin.reconstruct import FRAME_FILE, _read_frame, _reframe_stereo, _write_frame
+    from debris_twin.stages.reconstruct import FRAME_FILE, _read_frame, _reframe_stereo, _write_frame
 
     stereo = tmp_path / "stereo"
     (stereo / "depth_maps").mkdir(parents=True)
@@ -533,13 +533,13 @@ def test_similarity_inverse_and_json_round_trip():
     (1586, {"dense_size": 1600, "mapping": "m1"}, "m1", 1586, 1586),  # asked for
 ])  # fmt: skip
 def test_a_new_georeference_keeps_the_dense_size_it_barely_moves(size, earlier, mapping, dense_size, expected):
-    from debris_twin.reconstruct import kept_dense_size
+    from debris_twin.stages.reconstruct import kept_dense_size
 
     assert kept_dense_size(size, ReconstructOptions(dense_size=dense_size), earlier, mapping) == expected
 
 
 def test_fusion_tiles_fit_the_memory_budget_and_drop_only_what_they_say():
-    from debris_twin.reconstruct import FUSION_BYTES_PER_PIXEL, ViewFootprint, plan_fusion_tiles
+    from debris_twin.stages.reconstruct import FUSION_BYTES_PER_PIXEL, ViewFootprint, plan_fusion_tiles
 
     rng = np.random.default_rng(2)
     # A 10 x 10 grid of nadir views over 100 x 100 m, each with 2,000 depths spread over 20 x 20 m around its

@@ -19,7 +19,7 @@ from blender_entry import PACKAGE, load_extension  # noqa: E402
 
 load_extension()
 cloudprep = importlib.import_module(f"{PACKAGE}.addon.cloudprep")
-plyio = importlib.import_module(f"{PACKAGE}.core.plyio")
+plyio = importlib.import_module(f"{PACKAGE}.core.io.plyio")
 
 
 def site(ground_step: float = 0.02, seed: int = 0) -> plyio.PointCloud:

@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from debris_twin.cli import main
-from debris_twin.debris_table import read_table
-from debris_twin.plyio import read_ply
+from debris_twin.cli.main import main
+from debris_twin.io.debris_table import read_table
+from debris_twin.io.plyio import read_ply
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -128,7 +128,7 @@ def test_a_site_without_debris_gives_an_empty_list_and_says_so(tmp_path):
 
     cloud = read_ply(ROOT / "scenes" / "demo_labelled.ply")
     cloud.points["class"][:] = 0
-    from debris_twin.plyio import write_ply
+    from debris_twin.io.plyio import write_ply
 
     write_ply(tmp_path / "clean.ply", cloud)
     out = tmp_path / "out"

@@ -5,10 +5,11 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from debris_twin.cli import main
+from debris_twin.cli.main import main
 from debris_twin.errors import InputError
-from debris_twin.plyio import read_ply, write_ply
-from debris_twin.risk import (
+from debris_twin.io.plyio import read_ply, write_ply
+from debris_twin.io.tables import load_categories, load_classes
+from debris_twin.stages.risk import (
     AIR_DENSITY_KG_M3,
     flies_from_category,
     kinetic_energy,
@@ -16,7 +17,6 @@ from debris_twin.risk import (
     missile_speed,
     wind_cases,
 )
-from debris_twin.tables import load_categories, load_classes
 from sites import standard_site
 
 CLASSES = load_classes()

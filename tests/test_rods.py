@@ -14,12 +14,13 @@ import math
 import numpy as np
 import pytest
 
-from debris_twin import rods
-from debris_twin.cli_measure import table_rows
-from debris_twin.debris_table import MEASURE_COLUMNS
-from debris_twin.measure import measure_cloud
-from debris_twin.plyio import PointCloud, make_points
-from debris_twin.synthetic import (
+from debris_twin.cli.measure import table_rows
+from debris_twin.io.debris_table import MEASURE_COLUMNS
+from debris_twin.io.plyio import PointCloud, make_points
+from debris_twin.io.tables import load_classes
+from debris_twin.stages import rods
+from debris_twin.stages.measure import measure_cloud
+from debris_twin.synth.synthetic import (
     GroundPlane,
     SiteObject,
     SyntheticSite,
@@ -27,7 +28,6 @@ from debris_twin.synthetic import (
     pipe_bundle,
     sample_site,
 )
-from debris_twin.tables import load_classes
 
 CLASSES = load_classes()
 SLOPES = (0.0, 10.0)

@@ -6,8 +6,8 @@ from pathlib import Path
 import laspy
 import pytest
 
-from debris_twin.cli import main
-from debris_twin.plyio import read_ply
+from debris_twin.cli.main import main
+from debris_twin.io.plyio import read_ply
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO = ROOT / "scenes" / "demo"
@@ -86,7 +86,7 @@ def test_a_work_folder_copied_elsewhere_resumes(run_dir, tmp_path, capsys):
 
 
 def test_stage_keys_follow_contents_not_places(tmp_path):
-    from debris_twin.cli_run import _portable, _stamp
+    from debris_twin.pipeline.runner import _portable, _stamp
 
     a, b = tmp_path / "a", tmp_path / "b"
     for folder in (a, b):
@@ -130,8 +130,8 @@ def test_full_disk_then_interruption_keep_what_was_written_and_resume(run_dir, m
     # Last in this file: it reruns stages in the shared work folder and leaves it whole again.
     import errno
 
-    import debris_twin.atomic
-    import debris_twin.cli_measure
+    import debris_twin.cli.measure
+    import debris_twin.io.atomic
 
     work, args = run_dir
     state = json.loads((work / "run.json").read_text())
@@ -142,7 +142,7 @@ def test_full_disk_then_interruption_keep_what_was_written_and_resume(run_dir, m
     def no_space(fd):
         raise OSError(errno.ENOSPC, "No space left on device")
 
-    monkeypatch.setattr(debris_twin.atomic.os, "fsync", no_space)
+    monkeypatch.setattr(debris_twin.io.atomic.os, "fsync", no_space)
     capsys.readouterr()
     assert main(args) == 2
     err = capsys.readouterr().err
@@ -155,7 +155,7 @@ def test_full_disk_then_interruption_keep_what_was_written_and_resume(run_dir, m
     def interrupted(args):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(debris_twin.cli_measure, "run", interrupted)
+    monkeypatch.setattr(debris_twin.cli.measure, "run", interrupted)
     assert main(args) == 130
     monkeypatch.undo()
     capsys.readouterr()
@@ -166,7 +166,7 @@ def test_full_disk_then_interruption_keep_what_was_written_and_resume(run_dir, m
 
 
 def test_run_passes_the_reconstruction_options_on(tmp_path, monkeypatch):
-    import debris_twin.cli as cli
+    import debris_twin.cli.main as cli
 
     calls = []
     monkeypatch.setattr(cli, "main", lambda argv: calls.append(list(argv)) or 0)
@@ -185,7 +185,7 @@ def test_run_passes_the_reconstruction_options_on(tmp_path, monkeypatch):
 def _stages_that_write_their_outputs(work, labels, calls):
     """A stand-in for the stage commands: each records its name and writes what it leaves (run.OUTPUTS),
     with contents that say who wrote them."""
-    import debris_twin.cli_run as cli_run
+    import debris_twin.pipeline.runner as cli_run
 
     def stage(argv):
         calls.append(argv[0])
@@ -201,8 +201,8 @@ def _stages_that_write_their_outputs(work, labels, calls):
 
 
 def test_stages_rerun_on_new_code_and_on_changed_outputs(tmp_path, monkeypatch):
-    import debris_twin.cli as cli
-    import debris_twin.cli_run as cli_run
+    import debris_twin.cli.main as cli
+    import debris_twin.pipeline.runner as cli_run
 
     work, labels = tmp_path / "w", DEMO / "truth" / "labels"
     calls = []
@@ -227,7 +227,7 @@ def test_stages_rerun_on_new_code_and_on_changed_outputs(tmp_path, monkeypatch):
 def test_run_keeps_an_imported_reconstruction(tmp_path, monkeypatch):
     """A site brought in by import-reconstruction enters at segment: run must not replace the user's own
     reconstruction with a new one, must say so, and must chain on what was imported."""
-    import debris_twin.cli as cli
+    import debris_twin.cli.main as cli
     from debris_twin.errors import InputError
 
     work, labels = tmp_path / "w", DEMO / "truth" / "labels"
@@ -265,7 +265,7 @@ def test_run_keeps_an_imported_reconstruction(tmp_path, monkeypatch):
 
 
 def test_run_passes_the_segment_size_on_and_checks_it_first(tmp_path, monkeypatch):
-    import debris_twin.cli as cli
+    import debris_twin.cli.main as cli
     from debris_twin.errors import InputError
 
     calls = []
@@ -283,7 +283,7 @@ def test_run_passes_the_segment_size_on_and_checks_it_first(tmp_path, monkeypatc
 
 
 def test_run_segments_at_the_scale_of_the_models_calibration_by_default(tmp_path, monkeypatch):
-    import debris_twin.cli as cli
+    import debris_twin.cli.main as cli
 
     calls = []
     unscaled = {"value": False}
@@ -342,7 +342,7 @@ def test_a_second_run_in_the_same_work_folder_is_refused(tmp_path, monkeypatch):
     import subprocess
     import sys
 
-    import debris_twin.cli as cli
+    import debris_twin.cli.main as cli
     from debris_twin.errors import InputError
 
     work = tmp_path / "w"
@@ -418,7 +418,7 @@ def test_evaluate_refuses_a_run_of_another_site(run_dir, tmp_path, capsys):
 
 
 def test_run_checks_the_model_and_the_labels_before_the_reconstruction(tmp_path, monkeypatch):
-    import debris_twin.cli as cli
+    import debris_twin.cli.main as cli
     from debris_twin.errors import InputError
 
     calls = []

@@ -14,7 +14,7 @@ DEMO = ROOT / "scenes" / "demo"
     ([], None),  # neither: reconstruct takes its share of the machine's
 ])  # fmt: skip
 def test_the_memory_given_to_run_is_fusions_budget(tmp_path, monkeypatch, extra, fusion):
-    import debris_twin.cli as cli
+    import debris_twin.cli.main as cli
 
     calls = []
     monkeypatch.setattr(cli, "main", lambda argv: calls.append(list(argv)) or 0)
@@ -29,7 +29,7 @@ def test_the_memory_given_to_run_is_fusions_budget(tmp_path, monkeypatch, extra,
 
 @pytest.mark.parametrize("value", ["0", "-3", "nan", "lots"])
 def test_a_memory_that_is_no_amount_is_one_line_and_exit_2(tmp_path, capsys, value):
-    from debris_twin.cli import main
+    from debris_twin.cli.main import main
 
     with pytest.raises(SystemExit) as stopped:
         main(["run", str(DEMO / "images"), "-o", str(tmp_path / "w"), "--memory", value])

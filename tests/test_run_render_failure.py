@@ -25,8 +25,8 @@ PNG = bytes.fromhex("89504e470d0a1a0a0000000d4948445200000001000000010806000000"
 
 def _run_with(tmp_path, monkeypatch, render):
     """`run` with stand-ins for reconstruct and project, and `render` in place of the render process."""
-    import debris_twin.cli as cli
-    import debris_twin.cli_run as cli_run
+    import debris_twin.cli.main as cli
+    import debris_twin.pipeline.runner as cli_run
 
     real_main = cli.main
     work = tmp_path / "w"
@@ -45,7 +45,7 @@ def _run_with(tmp_path, monkeypatch, render):
         return real_main(argv)
 
     def fake_process(command):
-        assert Path(command[1]).name == "render_heatmaps.py"
+        assert command[1:3] == ["-m", "debris_twin_extension.addon.render_cli"]
         calls.append("render")
         return render(command)
 
@@ -62,7 +62,7 @@ KILLED = [sys.executable, "-c", "import os, signal; os.kill(os.getpid(), signal.
 
 @pytest.mark.skipif(not hasattr(signal, "SIGKILL"), reason="no SIGKILL here")
 def test_a_killed_render_still_gives_export_and_report_which_say_why(tmp_path, monkeypatch, capsys):
-    from debris_twin.cli_run import _run_process
+    from debris_twin.pipeline.runner import _run_process
 
     work, calls, args = _run_with(tmp_path, monkeypatch, lambda command: _run_process(KILLED))
     (work / "renders").mkdir(parents=True)
@@ -93,7 +93,7 @@ def test_a_killed_render_still_gives_export_and_report_which_say_why(tmp_path, m
         (out / "oblique_class.png").write_bytes(PNG)
         return 0, ""
 
-    monkeypatch.setattr(sys.modules["debris_twin.cli_run"], "_run_process",
+    monkeypatch.setattr(sys.modules["debris_twin.pipeline.runner"], "_run_process",
                         lambda command: calls.append("render") or renders(command))  # fmt: skip
     calls.clear()
     assert args.func(args) == 0
@@ -104,7 +104,7 @@ def test_a_killed_render_still_gives_export_and_report_which_say_why(tmp_path, m
 
 
 def test_a_render_that_stops_on_an_error_gives_its_own_words(tmp_path, monkeypatch, capsys):
-    from debris_twin.cli_run import _run_process
+    from debris_twin.pipeline.runner import _run_process
 
     failing = [sys.executable, "-c", "import sys; print('Fra:1 rendering', flush=True); "
                "print('render_heatmaps: error: risk.ply: no per-point ke_cat1', file=sys.stderr); sys.exit(2)"]
@@ -122,7 +122,7 @@ def test_a_failing_stage_other_than_the_render_still_stops_the_run(tmp_path, mon
     from debris_twin.errors import DebrisTwinError
 
     work, calls, args = _run_with(tmp_path, monkeypatch, lambda command: (0, ""))
-    monkeypatch.setattr("debris_twin.cli_measure.run", lambda a: 4)
+    monkeypatch.setattr("debris_twin.cli.measure.run", lambda a: 4)
     with pytest.raises(DebrisTwinError, match=r"stage measure failed: it stopped with exit code 4; fix it and rerun"):
         args.func(args)
     assert calls == ["reconstruct", "project", "measure"]
@@ -136,7 +136,7 @@ def test_a_failing_stage_other_than_the_render_still_stops_the_run(tmp_path, mon
     (1, "it stopped with exit code 1"),
 ])  # fmt: skip
 def test_how_a_stage_ended_is_said_in_words(code, words):
-    from debris_twin.runwatch import GB, MemoryWatch, describe_exit
+    from debris_twin.pipeline.runwatch import GB, MemoryWatch, describe_exit
 
     watch = MemoryWatch()
     watch.machine_peak, watch.machine_total, watch.stage_peak = 14.8 * GB, 15.6 * GB, 11.2 * GB
@@ -144,7 +144,7 @@ def test_how_a_stage_ended_is_said_in_words(code, words):
 
 
 def test_the_memory_watch_counts_the_stages_worker_processes():
-    from debris_twin.runwatch import GB, MemoryWatch
+    from debris_twin.pipeline.runwatch import GB, MemoryWatch
 
     # A child holding 200 MB: a figure from this process alone (ru_maxrss of self) would not see it.
     code = "b = bytearray(200 * 2**20); b[::4096] = b'x' * len(b[::4096]); import time; time.sleep(1.5)"
@@ -169,7 +169,7 @@ def test_the_memory_watch_counts_the_stages_worker_processes():
 def test_progress_to_a_log_is_a_line_every_few_percent():
     from tqdm import tqdm
 
-    from debris_twin.runwatch import LineProgress
+    from debris_twin.pipeline.runwatch import LineProgress
 
     log = io.StringIO()
     stream = LineProgress(log, step=5)
@@ -197,7 +197,7 @@ def test_progress_to_a_log_is_a_line_every_few_percent():
 def test_stacked_bars_each_give_their_own_lines_once():
     from tqdm import tqdm
 
-    from debris_twin.runwatch import LineProgress
+    from debris_twin.pipeline.runwatch import LineProgress
 
     log = io.StringIO()
     stream = LineProgress(log, step=10)

@@ -18,12 +18,12 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from debris_twin.cli import main
-from debris_twin.debris_table import read_table
-from debris_twin.georef import LocalFrame
-from debris_twin.plyio import GeoOrigin, read_ply
-from debris_twin.segment import DEFAULT_MODEL
-from debris_twin.tables import load_classes
+from debris_twin.cli.main import main
+from debris_twin.geo.georef import LocalFrame
+from debris_twin.io.debris_table import read_table
+from debris_twin.io.plyio import GeoOrigin, read_ply
+from debris_twin.io.tables import load_classes
+from debris_twin.stages.segment import DEFAULT_MODEL
 
 ROOT = Path(__file__).resolve().parents[1]
 CLASSES = load_classes()

@@ -11,9 +11,10 @@ import pytest
 onnx = pytest.importorskip("onnx")
 from onnx import TensorProto, helper, numpy_helper  # noqa: E402
 
-from debris_twin.cli import main  # noqa: E402
+from debris_twin.cli.main import main  # noqa: E402
 from debris_twin.errors import InputError  # noqa: E402
-from debris_twin.segment import (  # noqa: E402
+from debris_twin.io.tables import load_classes  # noqa: E402
+from debris_twin.stages.segment import (  # noqa: E402
     fit_logit_bias,
     iou_per_class,
     load_segmenter,
@@ -21,7 +22,6 @@ from debris_twin.segment import (  # noqa: E402
     segment_folder,
     segment_image,
 )
-from debris_twin.tables import load_classes  # noqa: E402
 
 CLASSES = load_classes()
 ROOT = Path(__file__).resolve().parents[1]
@@ -215,7 +215,7 @@ def test_cli_writes_masks_and_probabilities_and_resumes(tmp_path, capsys):
 
 
 def test_an_interrupted_segment_run_resumes_after_the_last_mask(tmp_path, monkeypatch):
-    import debris_twin.segment as segment
+    import debris_twin.stages.segment as segment
 
     images = tmp_path / "images"
     images.mkdir()

@@ -6,8 +6,15 @@ import cv2
 import numpy as np
 import pytest
 
-from debris_twin.segment import DEFAULT_MODEL, iou_per_class, list_images, load_segmenter, read_rgb, segment_image
-from debris_twin.tables import load_classes
+from debris_twin.io.tables import load_classes
+from debris_twin.stages.segment import (
+    DEFAULT_MODEL,
+    iou_per_class,
+    list_images,
+    load_segmenter,
+    read_rgb,
+    segment_image,
+)
 from sites import brighton_beach
 
 ROOT = Path(__file__).resolve().parents[1]

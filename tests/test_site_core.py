@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from debris_twin import envelope, exif
+from debris_twin.geo import envelope
+from debris_twin.io import exif
 
 
 def box_mesh(lo, hi):

@@ -20,8 +20,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from debris_twin import cameras, envelope, exif, plyio, tables
-from debris_twin.site_spec import load_spec
+from debris_twin.geo import envelope
+from debris_twin.io import cameras, exif, plyio, tables
+from debris_twin.synth.site_spec import load_spec
 from sites import site_module
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from debris_twin.errors import InputError
-from debris_twin.site_spec import load_spec, parse_spec
+from debris_twin.synth.site_spec import load_spec, parse_spec
 from sites import site_module
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -159,7 +159,7 @@ def test_objects_rest_on_the_ground_and_do_not_overlap():
 
 
 def test_meshes_are_closed_with_the_expected_volumes():
-    from debris_twin import envelope
+    from debris_twin.geo import envelope
 
     _, geometry = _modules()
     rng = np.random.default_rng(0)
@@ -207,7 +207,7 @@ def test_shipped_demo_is_complete_and_its_gps_carries_the_recorded_noise():
 
     from PIL import Image
 
-    from debris_twin import cameras, exif, plyio
+    from debris_twin.io import cameras, exif, plyio
 
     demo = SCENES / "demo"
     spec = load_spec(SCENES / "demo.toml")
@@ -250,7 +250,7 @@ def test_a_flight_line_shrunk_to_one_point_keeps_its_heading():
 def test_rendered_site_identity_names_a_site_by_its_spec_not_its_path(tmp_path):
     import json
 
-    from debris_twin.site_spec import rendered_site_identity
+    from debris_twin.synth.site_spec import rendered_site_identity
 
     site = tmp_path / "copied_here"
     (site / "truth").mkdir(parents=True)

@@ -1,7 +1,7 @@
 import pytest
 
 from debris_twin.errors import InputError
-from debris_twin.tables import FIXED_CLASS_NAMES, load_categories, load_classes
+from debris_twin.io.tables import FIXED_CLASS_NAMES, load_categories, load_classes
 
 BUILT_IN = load_classes()
 

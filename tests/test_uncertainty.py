@@ -6,12 +6,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from debris_twin.cli import main
-from debris_twin.evaluate import stated_error_coverage
-from debris_twin.measure import OUTLINE_SIGMA_SPACINGS, MeasureParams, measure_cloud
-from debris_twin.plyio import PointCloud
-from debris_twin.project import point_spacing
-from debris_twin.tables import load_classes
+from debris_twin.cli.main import main
+from debris_twin.io.plyio import PointCloud
+from debris_twin.io.tables import load_classes
+from debris_twin.stages.measure import OUTLINE_SIGMA_SPACINGS, MeasureParams, measure_cloud
+from debris_twin.stages.project import point_spacing
+from debris_twin.synth.evaluate import stated_error_coverage
 from sites import standard_site
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -12,10 +12,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from debris_twin.cli import main
-from debris_twin.debris_table import read_table
-from debris_twin.plyio import GeoOrigin, read_ply, write_ply
-from debris_twin.synthetic import GroundPlane, SiteObject, SyntheticSite, sample_site
+from debris_twin.cli.main import main
+from debris_twin.io.debris_table import read_table
+from debris_twin.io.plyio import GeoOrigin, read_ply, write_ply
+from debris_twin.synth.synthetic import GroundPlane, SiteObject, SyntheticSite, sample_site
 from sites import FT
 
 ORIGIN = GeoOrigin(lat=29.7604, lon=-95.3698, alt=15.0)
@@ -242,7 +242,7 @@ def test_segment_reads_photos_by_the_rule_reconstruct_uses(tmp_path, capsys):
 
 
 def test_an_imported_cloud_with_nan_coordinates_is_one_line(tmp_path, capsys):
-    from debris_twin.plyio import PointCloud, make_points
+    from debris_twin.io.plyio import PointCloud, make_points
 
     xyz = np.random.default_rng(0).uniform(-5, 5, (1000, 3))
     xyz[10, 0] = np.nan

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ...core.site_extras import CameraEffects
+from ...core.synth.site_extras import CameraEffects
 
 STREAM_EFFECTS = 13
 HAZE_COLOUR = np.array([0.78, 0.8, 0.83])

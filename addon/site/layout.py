@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ...core.errors import InputError
-from ...core.site_spec import SCHEDULE_40, W_SHAPES, SiteSpec
+from ...core.synth.site_spec import SCHEDULE_40, W_SHAPES, SiteSpec
 from . import flight as flightmod
 from . import geometry as geo
 from . import negatives as negmod

@@ -19,12 +19,12 @@ from pathlib import Path
 import bpy
 import numpy as np
 
-from ...core import exif
-from ...core.atomic import atomic_write
 from ...core.errors import InputError
-from ...core.plyio import GeoOrigin, PointCloud, make_points
-from ...core.site_spec import SiteSpec, load_spec
-from ...core.tables import load_classes
+from ...core.io import exif
+from ...core.io.atomic import atomic_write
+from ...core.io.plyio import GeoOrigin, PointCloud, make_points
+from ...core.io.tables import load_classes
+from ...core.synth.site_spec import SiteSpec, load_spec
 from . import build, effects, flight, render, truth
 from .layout import Site, build_site
 
@@ -212,7 +212,7 @@ def merge_cloud(site: Site, sitedir: Path) -> PointCloud | None:
     A view rendered by an earlier, completed run has no sample file any more: its points are taken
     from the cloud.ply that run wrote (the `view` field says which points are whose).
     """
-    from ...core.plyio import read_ply
+    from ...core.io.plyio import read_ply
 
     old_path = sitedir / "truth" / "cloud.ply"
     old = read_ply(old_path).points if old_path.is_file() else None

@@ -19,7 +19,7 @@ from pathlib import Path
 import bpy
 import numpy as np
 
-from ...core.site_spec import RenderSpec
+from ...core.synth.site_spec import RenderSpec
 from ..gpu import use_gpu
 from . import exr
 

@@ -1,0 +1,1 @@
+"""The `debris-twin` command line: one module per subcommand, argparse only."""

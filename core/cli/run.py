@@ -1,0 +1,47 @@
+"""`debris-twin run`: drone images to the ranked debris list, heatmaps, exports and report (pipeline/runner.py)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from ..pipeline import runner
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "run",
+        help="the whole chain: images to debris list, heatmaps, exports and report",
+        description="Reconstruct, segment, project, measure, risk, render, export and report, in WORKDIR, "
+        "resumably. See the stage commands for each stage's files.",
+    )
+    p.add_argument("images", type=Path, help="folder of drone images with GPS EXIF")
+    p.add_argument("-o", "--workdir", type=Path, required=True)
+    p.add_argument("--model", type=Path, default=None, help="segmentation model (default: the shipped one)")
+    p.add_argument("--truth-labels", type=Path, default=None, metavar="DIR",
+                   help="use these label images (a synthetic site's truth/labels) instead of the network")  # fmt: skip
+    p.add_argument("--wind", default=None, help="one category or speed (default: every category)")
+    p.add_argument("--risk-model", choices=("paper", "flight"), default="paper")
+    p.add_argument("--render", action=argparse.BooleanOptionalAction, default=True,
+                   help="render class and energy views with Blender (default on)")  # fmt: skip
+    p.add_argument("--geo", type=Path, default=None, help="OpenDroneMap geo.txt, passed to reconstruct")
+    p.add_argument("--gcp", type=Path, default=None, help="ground control points, passed to reconstruct")
+    p.add_argument("--strict-georef", action="store_true",
+                   help="passed to reconstruct: stop when the GPS georeference cannot be trusted")  # fmt: skip
+    p.add_argument("--max-image-size", type=int, default=None, help="passed to reconstruct")
+    p.add_argument("--dense-size", type=int, default=None, metavar="PX",
+                   help="passed to reconstruct: longest side of the dense images (default: from the GSD)")  # fmt: skip
+    p.add_argument("--fusion-memory", type=float, default=None, metavar="GB",
+                   help="passed to reconstruct: memory fusion may take before it works in tiles of the site "
+                   "(default: 60 %% of this machine's)")  # fmt: skip
+    p.add_argument("--memory", type=runner.gigabytes, default=None, metavar="GB",
+                   help="the memory the run may plan for, when the machine's is more than it may take (shared "
+                   "with other work): fusion's share of it is --fusion-memory's default")  # fmt: skip
+    p.add_argument("--mapper", choices=("incremental", "global"), default=None, help="passed to reconstruct")
+    p.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="passed to reconstruct: processes for the CPU stereo (default: one per core)")  # fmt: skip
+    p.add_argument("--segment-size", type=runner.segment_size, default="auto", metavar="PX|auto|model",
+                   help="the network's long side, passed to segment as --size; auto (default): the one at which "
+                   "a network pixel covers the ground the model's volume calibration was fitted at, from the "
+                   "reconstruction's ground sample; model: the model's own input size")  # fmt: skip
+    p.set_defaults(func=runner.run)

@@ -1,0 +1,1 @@
+"""Geodesy and geometry: frames and CRSs, the GPS fit, the ground, envelope volumes."""

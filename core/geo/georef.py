@@ -1,0 +1,484 @@
+"""Georeferencing: WGS84, a local east-north-up frame in metres, UTM, and robust similarity fits.
+
+Everything is vectorised numpy with WGS84 constants, so no projection library is needed:
+- geodetic (lat, lon in degrees, ellipsoidal height in m) <-> ECEF <-> local ENU around an origin;
+- UTM (EPSG 326zz north, 327zz south) by Krueger's series to sixth order (well under 1 mm in a zone);
+- a similarity (scale, rotation, translation) between two point sets (Umeyama), and a robust one
+  (RANSAC on minimal triples with local optimisation on the inliers) for camera centres vs GPS;
+- the two sidecar formats OpenDroneMap uses, which survey people already have:
+
+geo.txt (image positions; `--geo`):
+
+    EPSG:4326
+    DJI_0018.JPG -91.9945599 46.8426071 198.309
+    # image_name geo_x geo_y [geo_z [omega phi kappa [horizontal_accuracy vertical_accuracy]]]
+
+gcp_list.txt (ground control points; `--gcp`): the CRS line, then one line per observation of a point
+in an image; a point needs observations in two or more registered images, and three or more points
+are needed:
+
+    EPSG:32615
+    576700.12 5188150.40 158.20 812.5 431.0 DJI_0020.JPG gcp1
+    # geo_x geo_y geo_z im_x im_y image_name [gcp_name]
+
+The CRS line is `EPSG:4326` (geo_x = longitude, geo_y = latitude, degrees; z = ellipsoidal height),
+`EPSG:326zz` / `EPSG:327zz` or `WGS84 UTM 15N` (easting, northing, height in metres), or the PROJ
+string `+proj=utm +zone=15 [+south] +datum=WGS84`. Pixel coordinates have (0, 0) at the top-left
+corner of the image (the centre of the first pixel is (0.5, 0.5)), in the original image's pixels.
+Heights are used as given: EXIF GPS altitude is above sea level, so a few tens of metres of geoid
+separation shift the whole site vertically, which does not change any volume or distance.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from ..io.plyio import GeoOrigin
+
+WGS84_A = 6378137.0
+WGS84_F = 1.0 / 298.257223563
+WGS84_E2 = WGS84_F * (2.0 - WGS84_F)
+WGS84_B = WGS84_A * (1.0 - WGS84_F)
+UTM_K0 = 0.9996
+
+
+def ecef_from_geodetic(lat: np.ndarray, lon: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """(N, 3) Earth-centred Earth-fixed metres of WGS84 latitude, longitude (degrees) and height (m)."""
+    lat, lon = np.radians(np.asarray(lat, np.float64)), np.radians(np.asarray(lon, np.float64))
+    h = np.asarray(h, np.float64)
+    sl, cl = np.sin(lat), np.cos(lat)
+    n = WGS84_A / np.sqrt(1.0 - WGS84_E2 * sl * sl)
+    return np.stack([(n + h) * cl * np.cos(lon), (n + h) * cl * np.sin(lon), (n * (1.0 - WGS84_E2) + h) * sl], -1)
+
+
+def geodetic_from_ecef(xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Latitude, longitude (degrees) and height (m) of (N, 3) ECEF points (Bowring, then Newton steps)."""
+    xyz = np.asarray(xyz, np.float64)
+    x, y, z = xyz[..., 0], xyz[..., 1], xyz[..., 2]
+    p = np.hypot(x, y)
+    lon = np.arctan2(y, x)
+    ep2 = WGS84_E2 / (1.0 - WGS84_E2)
+    theta = np.arctan2(z * WGS84_A, p * WGS84_B)
+    lat = np.arctan2(z + ep2 * WGS84_B * np.sin(theta) ** 3, p - WGS84_E2 * WGS84_A * np.cos(theta) ** 3)
+    for _ in range(2):  # Bowring is already at the 0.1 mm level near the surface; two steps make it exact
+        n = WGS84_A / np.sqrt(1.0 - WGS84_E2 * np.sin(lat) ** 2)
+        h = p / np.cos(lat) - n
+        lat = np.arctan2(z, p * (1.0 - WGS84_E2 * n / (n + h)))
+    n = WGS84_A / np.sqrt(1.0 - WGS84_E2 * np.sin(lat) ** 2)
+    sl, cl = np.sin(lat), np.cos(lat)
+    h = p * cl + z * sl - WGS84_A * WGS84_A / n  # stable at every latitude
+    return np.degrees(lat), np.degrees(lon), h
+
+
+@dataclass(frozen=True)
+class LocalFrame:
+    """East-north-up metres on the tangent plane at a WGS84 origin (what every output uses)."""
+
+    lat: float
+    lon: float
+    alt: float
+
+    @property
+    def rotation(self) -> np.ndarray:
+        """Rows: east, north, up unit vectors in ECEF."""
+        la, lo = np.radians(self.lat), np.radians(self.lon)
+        sla, cla, slo, clo = np.sin(la), np.cos(la), np.sin(lo), np.cos(lo)
+        return np.array([[-slo, clo, 0.0], [-sla * clo, -sla * slo, cla], [cla * clo, cla * slo, sla]])
+
+    @property
+    def ecef_origin(self) -> np.ndarray:
+        return ecef_from_geodetic(np.array([self.lat]), np.array([self.lon]), np.array([self.alt]))[0]
+
+    def enu_from_geodetic(self, lat: np.ndarray, lon: np.ndarray, h: np.ndarray) -> np.ndarray:
+        return (ecef_from_geodetic(lat, lon, h) - self.ecef_origin) @ self.rotation.T
+
+    def geodetic_from_enu(self, enu: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return geodetic_from_ecef(np.asarray(enu, np.float64) @ self.rotation + self.ecef_origin)
+
+    @property
+    def geo_origin(self) -> GeoOrigin:
+        return GeoOrigin(lat=self.lat, lon=self.lon, alt=self.alt)
+
+    @classmethod
+    def from_geo_origin(cls, geo: GeoOrigin) -> LocalFrame:
+        if geo.lat is None or geo.lon is None:
+            raise InputError("the geographic origin has no latitude/longitude (an EPSG offset origin)")
+        return cls(float(geo.lat), float(geo.lon), float(geo.alt or 0.0))
+
+    @classmethod
+    def around(cls, lat: np.ndarray, lon: np.ndarray, h: np.ndarray) -> LocalFrame:
+        """An origin at the centroid of the positions, rounded (1e-6 deg, 1 m) so that it reads well."""
+        c = ecef_from_geodetic(lat, lon, h).mean(axis=0)
+        la, lo, hh = geodetic_from_ecef(c[None])
+        return cls(round(float(la[0]), 6), round(float(lo[0]), 6), float(np.round(hh[0])))
+
+
+# --- UTM (transverse Mercator, Krueger series) -----------------------------------------------
+
+_N = WGS84_F / (2.0 - WGS84_F)
+_A_RECT = WGS84_A / (1.0 + _N) * (1.0 + _N**2 / 4.0 + _N**4 / 64.0 + _N**6 / 256.0)
+_ALPHA = (
+    _N / 2 - 2 * _N**2 / 3 + 5 * _N**3 / 16 + 41 * _N**4 / 180 - 127 * _N**5 / 288 + 7891 * _N**6 / 37800,
+    13 * _N**2 / 48 - 3 * _N**3 / 5 + 557 * _N**4 / 1440 + 281 * _N**5 / 630 - 1983433 * _N**6 / 1935360,
+    61 * _N**3 / 240 - 103 * _N**4 / 140 + 15061 * _N**5 / 26880 + 167603 * _N**6 / 181440,
+    49561 * _N**4 / 161280 - 179 * _N**5 / 168 + 6601661 * _N**6 / 7257600,
+    34729 * _N**5 / 80640 - 3418889 * _N**6 / 1995840,
+    212378941 * _N**6 / 319334400,
+)
+_BETA = (
+    _N / 2 - 2 * _N**2 / 3 + 37 * _N**3 / 96 - _N**4 / 360 - 81 * _N**5 / 512 + 96199 * _N**6 / 604800,
+    _N**2 / 48 + _N**3 / 15 - 437 * _N**4 / 1440 + 46 * _N**5 / 105 - 1118711 * _N**6 / 3870720,
+    17 * _N**3 / 480 - 37 * _N**4 / 840 - 209 * _N**5 / 4480 + 5569 * _N**6 / 90720,
+    4397 * _N**4 / 161280 - 11 * _N**5 / 504 - 830251 * _N**6 / 7257600,
+    4583 * _N**5 / 161280 - 108847 * _N**6 / 3991680,
+    20648693 * _N**6 / 638668800,
+)
+_E = np.sqrt(WGS84_E2)
+
+
+def utm_zone_of_epsg(epsg: int) -> tuple[int, bool] | None:
+    """(zone, south) of a WGS84 UTM EPSG code, None for any other code."""
+    if 32601 <= epsg <= 32660:
+        return epsg - 32600, False
+    if 32701 <= epsg <= 32760:
+        return epsg - 32700, True
+    return None
+
+
+def utm_from_geodetic(lat: np.ndarray, lon: np.ndarray, zone: int, south: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Easting and northing (m) in a given UTM zone."""
+    phi = np.radians(np.asarray(lat, np.float64))
+    lam = np.radians(np.asarray(lon, np.float64) - (6.0 * zone - 183.0))
+    t = np.sinh(np.arctanh(np.sin(phi)) - _E * np.arctanh(_E * np.sin(phi)))
+    xi = np.arctan2(t, np.cos(lam))
+    eta = np.arctanh(np.sin(lam) / np.sqrt(1.0 + t * t))
+    x, y = eta.copy(), xi.copy()
+    for j, a in enumerate(_ALPHA, start=1):
+        x += a * np.cos(2 * j * xi) * np.sinh(2 * j * eta)
+        y += a * np.sin(2 * j * xi) * np.cosh(2 * j * eta)
+    easting = 500000.0 + UTM_K0 * _A_RECT * x
+    northing = UTM_K0 * _A_RECT * y + (10000000.0 if south else 0.0)
+    return easting, northing
+
+
+def geodetic_from_utm(
+    easting: np.ndarray, northing: np.ndarray, zone: int, south: bool
+) -> tuple[np.ndarray, np.ndarray]:
+    """Latitude and longitude (degrees) of UTM coordinates."""
+    xi = (np.asarray(northing, np.float64) - (10000000.0 if south else 0.0)) / (UTM_K0 * _A_RECT)
+    eta = (np.asarray(easting, np.float64) - 500000.0) / (UTM_K0 * _A_RECT)
+    xi_, eta_ = xi.copy(), eta.copy()
+    for j, b in enumerate(_BETA, start=1):
+        xi_ -= b * np.sin(2 * j * xi) * np.cosh(2 * j * eta)
+        eta_ -= b * np.cos(2 * j * xi) * np.sinh(2 * j * eta)
+    chi = np.arcsin(np.sin(xi_) / np.cosh(eta_))
+    lam = np.arctan2(np.sinh(eta_), np.cos(xi_))
+    # Conformal latitude -> geodetic latitude by fixed-point iteration on the isometric latitude.
+    t0 = np.tan(chi)
+    t = t0.copy()
+    for _ in range(6):
+        sigma = np.sinh(_E * np.arctanh(_E * t / np.sqrt(1.0 + t * t)))
+        tc = t * np.sqrt(1.0 + sigma * sigma) - sigma * np.sqrt(1.0 + t * t)
+        dt = (t0 - tc) / np.sqrt(1.0 + tc * tc) * (1.0 + (1.0 - WGS84_E2) * t * t) / (
+            (1.0 - WGS84_E2) * np.sqrt(1.0 + t * t)
+        )
+        t = t + dt
+    return np.degrees(np.arctan(t)), np.degrees(lam) + (6.0 * zone - 183.0)
+
+
+# --- Coordinate reference systems of the sidecar files -----------------------------------------
+
+
+@dataclass(frozen=True)
+class Crs:
+    """WGS84 geographic (epsg 4326) or WGS84 UTM."""
+
+    epsg: int
+
+    @property
+    def utm(self) -> tuple[int, bool] | None:
+        return utm_zone_of_epsg(self.epsg)
+
+    def geodetic(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(lat, lon) of coordinates in this CRS (x = lon or easting, y = lat or northing)."""
+        if self.epsg == 4326:
+            return np.asarray(y, np.float64), np.asarray(x, np.float64)
+        zone, south = self.utm  # type: ignore[misc]
+        return geodetic_from_utm(x, y, zone, south)
+
+
+def parse_crs(text: str, where: str) -> Crs:
+    """The CRS line of an OpenDroneMap sidecar file."""
+    s = text.strip()
+    m = re.fullmatch(r"(?i)epsg:(\d+)", s)
+    if m:
+        epsg = int(m.group(1))
+        if epsg == 4326 or utm_zone_of_epsg(epsg):
+            return Crs(epsg)
+        raise InputError(f"{where}: CRS EPSG:{epsg} is not supported (use EPSG:4326 or a WGS84 UTM zone, 326zz/327zz)")
+    m = re.fullmatch(r"(?i)wgs\s*84\s+utm\s+(\d{1,2})\s*([ns])", s)
+    if m and 1 <= int(m.group(1)) <= 60:
+        return Crs((32700 if m.group(2).lower() == "s" else 32600) + int(m.group(1)))
+    if s.startswith("+proj"):
+        words = {w.split("=")[0]: (w.split("=", 1)[1] if "=" in w else "") for w in s.split()}
+        if words.get("+proj") == "utm" and words.get("+zone", "").isdigit() and words.get("+datum", "WGS84") == "WGS84":
+            return Crs((32700 if "+south" in words else 32600) + int(words["+zone"]))
+        if words.get("+proj") in ("longlat", "latlong") and words.get("+datum", "WGS84") == "WGS84":
+            return Crs(4326)
+    raise InputError(
+        f"{where}: first line must name the CRS (EPSG:4326, EPSG:326zz, 'WGS84 UTM 15N' or +proj=utm ...), got {s!r}"
+    )
+
+
+@dataclass(frozen=True)
+class GeoPosition:
+    lat: float
+    lon: float
+    alt: float | None
+
+
+def _data_lines(path: Path) -> tuple[str, list[tuple[int, list[str]]]]:
+    if not path.is_file():
+        raise InputError(f"{path}: no such file")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: unreadable ({exc})") from None
+    lines = [(i, ln.split("#", 1)[0].strip()) for i, ln in enumerate(text.splitlines(), start=1)]
+    lines = [(i, ln) for i, ln in lines if ln]
+    if not lines:
+        raise InputError(f"{path}: empty file")
+    return lines[0][1], [(i, ln.split()) for i, ln in lines[1:]]
+
+
+def read_geo_txt(path: str | os.PathLike[str]) -> dict[str, GeoPosition]:
+    """Image positions from an OpenDroneMap geo.txt, by image name."""
+    path = Path(path)
+    header, rows = _data_lines(path)
+    crs = parse_crs(header, str(path))
+    names, xs, ys, zs = [], [], [], []
+    for line_no, words in rows:
+        if len(words) < 3:
+            raise InputError(f"{path}:{line_no}: expected 'image_name geo_x geo_y [geo_z ...]'")
+        try:
+            x, y = float(words[1]), float(words[2])
+            z = float(words[3]) if len(words) > 3 else np.nan
+        except ValueError:
+            raise InputError(f"{path}:{line_no}: coordinates must be numbers, got {' '.join(words[1:4])!r}") from None
+        if not (np.isfinite(x) and np.isfinite(y)):
+            raise InputError(f"{path}:{line_no}: non-finite coordinates")
+        names.append(words[0])
+        xs.append(x)
+        ys.append(y)
+        zs.append(z)
+    if not names:
+        raise InputError(f"{path}: no image positions after the CRS line")
+    lat, lon = crs.geodetic(np.array(xs), np.array(ys))
+    if np.any(np.abs(lat) > 90) or np.any(np.abs(lon) > 180):
+        raise InputError(f"{path}: latitude/longitude out of range (is the CRS line right? x is the longitude)")
+    return {
+        n: GeoPosition(float(a), float(o), None if np.isnan(z) else float(z))
+        for n, a, o, z in zip(names, lat, lon, zs, strict=True)
+    }
+
+
+@dataclass(frozen=True)
+class GcpObservation:
+    name: str
+    lat: float
+    lon: float
+    alt: float
+    image: str
+    x: float
+    y: float
+
+
+def read_gcp_file(path: str | os.PathLike[str]) -> list[GcpObservation]:
+    """Ground control point observations from an OpenDroneMap gcp_list.txt."""
+    path = Path(path)
+    header, rows = _data_lines(path)
+    crs = parse_crs(header, str(path))
+    raw = []
+    for line_no, words in rows:
+        if len(words) < 6:
+            raise InputError(f"{path}:{line_no}: expected 'geo_x geo_y geo_z im_x im_y image_name [gcp_name]'")
+        try:
+            vals = [float(w) for w in words[:5]]
+        except ValueError:
+            raise InputError(f"{path}:{line_no}: the first five fields must be numbers") from None
+        if not np.isfinite(vals).all():
+            raise InputError(f"{path}:{line_no}: non-finite value")
+        # Without a name, observations of one point are recognised by identical coordinates.
+        name = words[6] if len(words) > 6 else f"{words[0]},{words[1]},{words[2]}"
+        raw.append((name, vals, words[5]))
+    if not raw:
+        raise InputError(f"{path}: no control point observations after the CRS line")
+    lat, lon = crs.geodetic(np.array([v[0] for _, v, _ in raw]), np.array([v[1] for _, v, _ in raw]))
+    return [
+        GcpObservation(name, float(la), float(lo), v[2], image, v[3], v[4])
+        for (name, v, image), la, lo in zip(raw, lat, lon, strict=True)
+    ]
+
+
+# --- Similarity transforms --------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Similarity:
+    """x_new = scale * R @ x_old + t."""
+
+    scale: float
+    R: np.ndarray
+    t: np.ndarray
+
+    @classmethod
+    def identity(cls) -> Similarity:
+        return cls(1.0, np.eye(3), np.zeros(3))
+
+    def apply(self, xyz: np.ndarray) -> np.ndarray:
+        return self.scale * np.asarray(xyz, np.float64) @ self.R.T + self.t
+
+    def then(self, other: Similarity) -> Similarity:
+        """other after self."""
+        return Similarity(other.scale * self.scale, other.R @ self.R, other.scale * other.R @ self.t + other.t)
+
+    def inverse(self) -> Similarity:
+        Rt = self.R.T
+        return Similarity(1.0 / self.scale, Rt, -(Rt @ self.t) / self.scale)
+
+    def close_to(self, other: Similarity) -> bool:
+        """The same transform up to float rounding (as written to and read back from JSON)."""
+        return bool(np.isclose(self.scale, other.scale, rtol=1e-12, atol=0.0) and np.allclose(self.R, other.R, rtol=0,
+                    atol=1e-12) and np.allclose(self.t, other.t, rtol=1e-12, atol=1e-9))  # fmt: skip
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Similarity:
+        return cls(float(d["scale"]), np.asarray(d["rotation"], np.float64).reshape(3, 3),
+                   np.asarray(d["translation"], np.float64).reshape(3))  # fmt: skip
+
+    def to_pycolmap(self):  # noqa: ANN201 (pycolmap is imported lazily)
+        import pycolmap
+
+        return pycolmap.Sim3d(self.scale, pycolmap.Rotation3d(self.R), self.t.reshape(3, 1))
+
+    def to_dict(self) -> dict:
+        return {"scale": self.scale, "rotation": self.R.tolist(), "translation": self.t.tolist()}
+
+
+def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True) -> Similarity:
+    """Least-squares similarity taking src (N, 3) onto dst (N, 3) (Umeyama 1991)."""
+    src, dst = np.asarray(src, np.float64), np.asarray(dst, np.float64)
+    ms, md = src.mean(axis=0), dst.mean(axis=0)
+    a, b = src - ms, dst - md
+    cov = b.T @ a / len(src)
+    u, d, vt = np.linalg.svd(cov)
+    s = np.ones(3)
+    if np.linalg.det(u) * np.linalg.det(vt) < 0:
+        s[2] = -1.0
+    R = u @ np.diag(s) @ vt
+    var = (a * a).sum() / len(src)
+    scale = float((d * s).sum() / var) if with_scale and var > 0 else 1.0
+    return Similarity(scale, R, md - scale * R @ ms)
+
+
+def ground_sample(georef: dict) -> tuple[float, int] | None:
+    """(m of ground per photo pixel, photo long side in px) from the "georef" part of a
+    reconstruction.json; None when the reconstruction is not metric or states no figure."""
+    gsd = georef.get("gsd") or {}
+    if georef.get("unscaled") or not gsd.get("per_pixel") or not gsd.get("image_size"):
+        return None
+    return float(gsd["per_pixel"]), int(gsd["image_size"])
+
+
+def scale_sigma(dst: np.ndarray, residuals: np.ndarray) -> float | None:
+    """Relative standard deviation of a fitted similarity's scale (0.01: 1 %), from its residuals.
+
+    With the positions' noise isotropic, sigma per axis, and the model side exact, least squares
+    gives var(s) / s^2 = sigma^2 / sum |dst_i - mean|^2; sigma comes from the residuals with the
+    7 parameters of the similarity taken off the 3 N degrees of freedom. Volumes scale with s^3, so
+    their share of this error is three times it. None when there are too few positions to tell.
+    """
+    dst = np.asarray(dst, np.float64)
+    r = np.asarray(residuals, np.float64)
+    dof = 3 * len(dst) - 7
+    spread = float(((dst - dst.mean(axis=0)) ** 2).sum())
+    if dof <= 0 or spread <= 0:
+        return None
+    sigma = np.sqrt(float((r * r).sum()) / dof)
+    return float(sigma / np.sqrt(spread))
+
+
+def _planarity(points: np.ndarray) -> np.ndarray:
+    """Singular values of the centred points, largest first."""
+    return np.linalg.svd(points - points.mean(axis=0), compute_uv=False)
+
+
+def ransac_similarity(
+    src: np.ndarray, dst: np.ndarray, threshold: float, iterations: int = 2000, seed: int = 0
+) -> tuple[Similarity, np.ndarray]:
+    """A similarity from src onto dst robust to outliers (bad GPS fixes), and the inlier mask.
+
+    Minimal samples of three non-collinear pairs; the model with most inliers (ties: lowest squared
+    error) is refined on its inliers until the inlier set stops changing (LO-RANSAC).
+    """
+    src, dst = np.asarray(src, np.float64), np.asarray(dst, np.float64)
+    n = len(src)
+    if n < 3:
+        raise InputError(f"a similarity needs at least 3 positions, got {n}")
+    rng = np.random.default_rng(seed)
+    thr2 = threshold * threshold
+    if n <= 12:
+        from itertools import combinations
+
+        samples = np.array(list(combinations(range(n), 3)))
+    else:
+        samples = np.array([rng.choice(n, 3, replace=False) for _ in range(iterations)])
+    best_key, best_mask = None, None
+    for idx in samples:
+        sv = _planarity(dst[idx])
+        if sv[1] < 1e-3 * max(sv[0], 1e-12):
+            continue  # collinear triple: rotation about the line is undetermined
+        sim = umeyama(src[idx], dst[idx])
+        r2 = ((sim.apply(src) - dst) ** 2).sum(axis=1)
+        mask = r2 < thr2
+        key = (int(mask.sum()), -float(np.minimum(r2, thr2).sum()))
+        if best_key is None or key > best_key:
+            best_key, best_mask = key, mask
+    if best_mask is None or best_mask.sum() < 3:
+        raise InputError(
+            "positions are collinear or agree with no similarity (all on one line, or no three within "
+            f"{threshold:g} m of a common fit)"
+        )
+    mask = best_mask
+    for _ in range(20):
+        sim = umeyama(src[mask], dst[mask])
+        r2 = ((sim.apply(src) - dst) ** 2).sum(axis=1)
+        new = r2 < thr2
+        if new.sum() < 3 or np.array_equal(new, mask):
+            break
+        mask = new
+    return umeyama(src[mask], dst[mask]), mask
+
+
+def is_collinear(points: np.ndarray, tol: float = 0.02) -> bool:
+    """True when the points spread along one line only (a single flight line)."""
+    sv = _planarity(np.asarray(points, np.float64))
+    return bool(sv[1] < tol * max(sv[0], 1e-12))
+
+
+def triangulate_rays(centers: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, float]:
+    """Least-squares point nearest to all rays (centres (N, 3), directions (N, 3)), and the largest
+    angle between two of the rays in degrees (a small one means a poorly determined point)."""
+    d = directions / np.linalg.norm(directions, axis=1, keepdims=True)
+    proj = np.eye(3)[None] - d[:, :, None] * d[:, None, :]
+    A = proj.sum(axis=0)
+    b = np.einsum("nij,nj->i", proj, centers)
+    point = np.linalg.lstsq(A, b, rcond=None)[0]
+    cosines = np.clip(d @ d.T, -1.0, 1.0)
+    return point, float(np.degrees(np.arccos(cosines.min())))

@@ -1,0 +1,142 @@
+"""Wind-borne kinetic energy of each debris object per Saffir-Simpson category (Eq. 3 and beyond).
+
+`paper`: KE = 1/2 * m * U^2 with m = bulk density * V (the seed paper's Eq. 3, after Wills et al.
+2002): the whole object at the full wind speed, whether or not it can fly.
+
+`flight`: the debris-flight physics of docs/domain.md:
+  - a stack or bundle releases one unit at a time (a sheet, a pipe), so the missile is one unit;
+  - the unit flies when U >= U_f = sqrt(2 I m g / (rho_air C_F A)) (Wills et al. 2002 form),
+    A the unit's plan area; a compact box also goes when it overturns,
+    U_o = sqrt(m g b / (rho_air C_F A_f h)), and it then tumbles as debris;
+  - its speed after a flight of x metres is u = U (1 - exp(-sqrt(C_F rho_air A x / m)))
+    (Lin, Holmes & Letchford 2006-2007), x = `flight_distance_m` (default 10 m, a missile
+    crossing a jobsite to the next building; typical flights last 1-2.5 s);
+  - KE = 1/2 m_unit u^2 when U >= U_f, else 0.
+Both models report U_f and the lowest category whose lower-bound speed reaches it
+(`flies_from_cat`, 0 when even category 5's lower bound is below U_f).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+
+from ..errors import InputError
+from ..io.tables import Category, DebrisClass
+
+AIR_DENSITY_KG_M3 = 1.225  # ISA sea level
+GRAVITY_M_S2 = 9.80665
+DEFAULT_FLIGHT_DISTANCE_M = 10.0
+MODELS = ("paper", "flight")
+_SPEED_UNITS = {"m/s": 1.0, "mps": 1.0, "mph": 0.44704, "kmh": 1 / 3.6, "km/h": 1 / 3.6, "kt": 0.514444, "kn": 0.514444}
+
+
+@dataclass(frozen=True)
+class WindCase:
+    """One wind speed to evaluate: a category's lower bound or a speed the user gave."""
+
+    key: str  # column stem: "ke_cat3" or "ke"
+    speed_mps: float
+    label: str
+
+
+def wind_cases(wind: str | None, categories: tuple[Category, ...]) -> list[WindCase]:
+    """All categories when wind is None; one category for '1'..'5'; one speed for '45m/s', '100mph'."""
+    if wind is None:
+        return [_category_case(c) for c in categories]
+    text = wind.strip().lower().replace(" ", "")
+    if text.isdigit():
+        number = int(text)
+        for c in categories:
+            if c.number == number:
+                return [_category_case(c)]
+        raise InputError(f"--wind {wind}: no such category (have {', '.join(str(c.number) for c in categories)})")
+    match = re.fullmatch(r"([0-9]*\.?[0-9]+)(m/s|mps|mph|kmh|km/h|kt|kn)", text)
+    if not match:
+        raise InputError(f"--wind {wind}: give a category 1..5 or a speed such as 45m/s, 100mph, 160kmh, 90kt")
+    speed = float(match.group(1)) * _SPEED_UNITS[match.group(2)]
+    if not 0 < speed < 150:
+        raise InputError(f"--wind {wind}: speed must be between 0 and 150 m/s")
+    return [WindCase("ke", speed, f"{speed:.1f} m/s ({speed / 0.44704:.0f} mph)")]
+
+
+def _category_case(c: Category) -> WindCase:
+    return WindCase(f"ke_cat{c.number}", c.lower_mps, f"Category {c.number} (>= {c.lower_mps:.1f} m/s, {c.mph} mph)")
+
+
+@dataclass(frozen=True)
+class Missile:
+    """The unit that flies first, and when."""
+
+    units: int  # how many units the object holds (sheets in a stack, pipes in a bundle)
+    unit_mass_kg: float
+    unit_area_m2: float  # plan area (lift and drag reference)
+    u_flight_mps: float
+
+
+def missile_of(debris: DebrisClass, volume_m3: float, mass_kg: float, length_m: float) -> Missile:
+    """Split an object into units by the class table and find the speed at which one flies."""
+    length = debris.unit_length_m if debris.unit_length_m > 0 else max(length_m, debris.unit_width_m)
+    unit_volume = debris.envelope_fill * length * debris.unit_width_m * debris.unit_height_m
+    units = max(1, int(round(volume_m3 / unit_volume)))
+    # An object smaller than one unit (an offcut) flies as itself.
+    unit_mass = min(debris.bulk_density_kg_m3 * unit_volume, mass_kg) if units == 1 else (mass_kg / units)
+    if debris.shape == "sheet" or debris.shape == "rod":
+        # A rod lying on the ground meets the wind with its deeper side (a girder's web depth).
+        across = debris.unit_width_m if debris.shape == "sheet" else max(debris.unit_width_m, debris.unit_height_m)
+        area = length * across
+        u_f = math.sqrt(2 * debris.restraint_factor * unit_mass * GRAVITY_M_S2 /
+                        (AIR_DENSITY_KG_M3 * debris.force_coefficient * area))  # fmt: skip
+    else:
+        frontal = max(length, debris.unit_width_m) * debris.unit_height_m
+        base = min(length, debris.unit_width_m)
+        area = length * debris.unit_width_m
+        lift = math.sqrt(2 * debris.restraint_factor * unit_mass * GRAVITY_M_S2 /
+                         (AIR_DENSITY_KG_M3 * debris.force_coefficient * frontal))  # fmt: skip
+        overturn = math.sqrt(
+            debris.restraint_factor * unit_mass * GRAVITY_M_S2 * base
+            / (AIR_DENSITY_KG_M3 * debris.force_coefficient * frontal * debris.unit_height_m)
+        )
+        u_f = min(lift, overturn)
+    return Missile(units, unit_mass, area, u_f)
+
+
+def missile_speed(wind_mps: float, missile: Missile, drag_coefficient: float, distance_m: float) -> float:
+    """Horizontal speed after `distance_m` of flight (Lin, Holmes & Letchford)."""
+    k = drag_coefficient * AIR_DENSITY_KG_M3 * missile.unit_area_m2 * distance_m / missile.unit_mass_kg
+    return wind_mps * (1.0 - math.exp(-math.sqrt(k)))
+
+
+def kinetic_energy(
+    model: str,
+    debris: DebrisClass,
+    mass_kg: float,
+    missile: Missile,
+    wind_mps: float,
+    flight_distance_m: float = DEFAULT_FLIGHT_DISTANCE_M,
+) -> float:
+    if model == "paper":
+        return 0.5 * mass_kg * wind_mps**2
+    if model == "flight":
+        if wind_mps < missile.u_flight_mps:
+            return 0.0
+        u = missile_speed(wind_mps, missile, debris.force_coefficient, flight_distance_m)
+        return 0.5 * missile.unit_mass_kg * u**2
+    raise InputError(f"--model must be one of {', '.join(MODELS)}, got {model!r}")
+
+
+def flies_from_category(u_flight_mps: float, categories: tuple[Category, ...]) -> int:
+    for c in categories:
+        if c.lower_mps >= u_flight_mps:
+            return c.number
+    return 0
+
+
+def urgency(flies_from_cat: int, design_ke_j: float) -> tuple[int, float]:
+    """Sort key of the action list: what flies in the weakest storm first, then the most energy.
+
+    Objects that no category moves (flies_from_cat 0) come last; `design_ke_j` is the energy at
+    the design category (category 3, the first major hurricane).
+    """
+    return (int(flies_from_cat) or 99, -float(design_ke_j))
