@@ -28,6 +28,9 @@ class DenseWorkspace:
     DEPTH_MAPS = "depth_maps"
     NORMAL_MAPS = "normal_maps"
     FUSED = "fused.ply"
+    FRAME = "frame.json"  # in sparse/ and stereo/: the georeferenced frame the part is in (a new one moves it)
+    STEREO_KEY = ".stereo_key"  # in stereo/: the stereo run its maps are of
+    FUSION_CONFIG = "fusion.cfg"  # in stereo/: the views pycolmap's fusion reads (COLMAP's name)
     FUSION_TILES = "tiles"  # fusion's finished tiles while it works in parts, for a resume
     FUSION_TILE = ".fusion_tile"  # one tile's workspace while pycolmap fuses it
     COLMAP_FUSED = ".fused_colmap.ply"  # pycolmap's raw output, read and removed at once
@@ -68,9 +71,11 @@ class WorkDir:
     # reconstruct (or import-reconstruction)
     RECONSTRUCTION = "reconstruction.json"
     DATABASE = "database.db"
+    SFM = "sfm"  # the mapper's model, in its own frame (sparse/ holds it georeferenced)
     SPARSE = "sparse"
     DENSE = "dense"
     GEO_ORIGIN = "geo_origin.json"  # beside an imported model: its geographic origin
+    STEP_RECORDS = ".stages"  # reconstruct's record of each finished inner step, for a resume
     # segment
     MASKS = "masks"
     SEGMENT_RECORD = "segment.json"  # inside masks/
@@ -105,8 +110,16 @@ class WorkDir:
         return self.root / self.DATABASE
 
     @property
+    def sfm(self) -> Path:
+        return self.root / self.SFM
+
+    @property
     def sparse(self) -> Path:
         return self.root / self.SPARSE
+
+    @property
+    def step_records(self) -> Path:
+        return self.root / self.STEP_RECORDS
 
     @property
     def dense(self) -> DenseWorkspace:
