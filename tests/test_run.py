@@ -86,7 +86,8 @@ def test_a_work_folder_copied_elsewhere_resumes(run_dir, tmp_path, capsys):
 
 
 def test_stage_keys_follow_contents_not_places(tmp_path):
-    from debris_twin.pipeline.runner import _portable, _stamp
+    from debris_twin.pipeline.provenance import content_stamp as _stamp
+    from debris_twin.pipeline.provenance import portable as _portable
 
     a, b = tmp_path / "a", tmp_path / "b"
     for folder in (a, b):

@@ -15,7 +15,6 @@ imported changes. One run at a time in a work folder: a second is refused (`_loc
 from __future__ import annotations
 
 import argparse
-import hashlib
 import importlib.metadata
 import json
 import subprocess
@@ -29,7 +28,9 @@ from .. import __version__
 from ..errors import DebrisTwinError, InputError
 from ..geo.georef import ground_sample
 from ..io.atomic import atomic_write
+from ..pipeline.provenance import DictRecords, Steps, content_stamp, digest, file_digest, portable
 from ..pipeline.runwatch import GB, LineProgress, MemoryWatch, describe_exit, line_progress_needed
+from ..pipeline.workdir import WorkDir
 from ..stages.segment import DEFAULT_MODEL, list_images
 
 PACKAGE = Path(__file__).resolve().parents[1]  # the installed debris_twin
@@ -40,64 +41,29 @@ RENDER_MODULE = "debris_twin_extension.addon.render_cli"
 # What each stage leaves that nothing after it rewrites: a stage whose outputs were changed or removed
 # since (by hand, or by running a stage command alone) runs again.
 OUTPUTS: dict[str, Callable[[Path, Path], list[Path]]] = {
-    "reconstruct": lambda work, masks: [work / "dense" / "fused.ply", work / "sparse"],
+    "reconstruct": lambda work, masks: [WorkDir(work).fused, WorkDir(work).sparse],
     "segment": lambda work, masks: [masks],
-    "project": lambda work, masks: [work / "labelled.ply"],
-    "measure": lambda work, masks: [work / "measured.ply"],
-    "risk": lambda work, masks: [work / "risk.ply", work / "debris.csv"],
-    "render": lambda work, masks: [work / "renders"],
-    "export": lambda work, masks: [work / "site.laz", work / "objects.geojson"],
-    "report": lambda work, masks: [work / "report.html"],
+    "project": lambda work, masks: [WorkDir(work).labelled],
+    "measure": lambda work, masks: [WorkDir(work).measured],
+    "risk": lambda work, masks: [WorkDir(work).risk, WorkDir(work).debris_table],
+    "render": lambda work, masks: [WorkDir(work).renders],
+    "export": lambda work, masks: [WorkDir(work).site_cloud, WorkDir(work).objects_geojson],
+    "report": lambda work, masks: [WorkDir(work).report],
 }
-
-
-def _checksums(images: list[Path]) -> dict[str, str]:
-    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in images}
-
-
-def _signature(*parts: object) -> str:
-    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
-
-
-def _file_digest(path: Path, cache: dict) -> str:
-    """Content digest of a file, reused while its size and modification time stay what they were."""
-    info = path.stat()
-    key = str(path.resolve())
-    known = cache.get(key)
-    if known and known[0] == info.st_size and known[1] == info.st_mtime_ns:
-        return known[2]
-    h = hashlib.sha256()  # hardware-accelerated here: 3x blake2b
-    with open(path, "rb") as handle:
-        while chunk := handle.read(1 << 22):
-            h.update(chunk)
-    cache[key] = [info.st_size, info.st_mtime_ns, h.hexdigest()[:32]]
-    return cache[key][2]
-
-
-def _stamp(paths: list[Path], cache: dict) -> list:
-    """What a stage's inputs hold: names below each input and their contents, not where they are or
-    when they were written, so that a work folder moved or copied elsewhere resumes where it was."""
-    out = []
-    for path in paths:
-        files = sorted(f for f in path.rglob("*") if f.is_file()) if path.is_dir() else [path]
-        out.append([(f.relative_to(path).as_posix() if path.is_dir() else "", _file_digest(f, cache))
-                    for f in files])  # fmt: skip
-    return out
 
 
 def _code_digest() -> str:
     """What the stages' code holds: after an upgrade, a rerun recomputes what the new code would change
     (reconstruct and segment still skip their own finished steps, keyed by their inputs)."""
-    h = hashlib.sha256()
     roots = [PACKAGE]
     extension = _extension_addon()
     if extension is not None:  # the render stage's code
         roots.append(extension)
+    files = []
     for root in roots:
-        files = [*root.rglob("*.py"), *(root / "data").glob("*.toml")]
-        for path in sorted(set(files)):
-            h.update(f"{root.name}/{path.relative_to(root).as_posix()}".encode() + b"\0" + path.read_bytes())
-    return h.hexdigest()[:16]
+        for path in sorted({*root.rglob("*.py"), *(root / "data").glob("*.toml")}):
+            files.append((f"{root.name}/{path.relative_to(root).as_posix()}", file_digest(path)))
+    return digest(files)
 
 
 def _extension_addon() -> Path | None:
@@ -109,20 +75,6 @@ def _extension_addon() -> Path | None:
     except ImportError:
         return None
     return Path(spec.origin).parent if spec is not None and spec.origin else None
-
-
-def _portable(command: list[str], places: dict[str, Path]) -> list[str]:
-    """The command with each of `places` written as its name: the stage's key must not change when
-    the work folder, the images or the repository move (their contents are in the stamp)."""
-    prefixes = sorted(((str(path), name) for name, path in places.items()), key=lambda p: -len(p[0]))
-    out = []
-    for arg in command:
-        for prefix, name in prefixes:
-            if arg == prefix or arg.startswith(prefix + "/"):
-                arg = name + arg[len(prefix):]
-                break
-        out.append(arg)
-    return out
 
 
 def _peak_mib() -> float:
@@ -180,9 +132,8 @@ def segment_size(text: str) -> int | str:
 
 def _ground_sample(work: Path) -> float | None:
     """The reconstruction's ground per photo pixel (m), None when it has none or is not metric."""
-    path = work / "reconstruction.json"
     try:
-        georef = json.loads(path.read_text()).get("georef") or {}
+        georef = json.loads(WorkDir(work).reconstruction.read_text()).get("georef") or {}
     except (OSError, ValueError):
         return None
     sample = ground_sample(georef)
@@ -195,7 +146,7 @@ def _lock_workdir(work: Path) -> IO[str]:
     process ends, killed or not, so a stale lock file never blocks a rerun."""
     import os
 
-    handle = open(work / ".run.lock", "a+")  # noqa: SIM115 (held open for the whole run)
+    handle = open(WorkDir(work).run_lock, "a+")  # noqa: SIM115 (held open for the whole run)
     try:
         import fcntl
     except ImportError:  # Windows: no flock; the run goes on unguarded rather than not at all
@@ -220,7 +171,7 @@ def _lock_workdir(work: Path) -> IO[str]:
 def _imported(work: Path) -> dict | None:
     """What import-reconstruction brought into WORKDIR (its record in reconstruction.json), None when the
     reconstruction there is the project's own or there is none yet."""
-    path = work / "reconstruction.json"
+    path = WorkDir(work).reconstruction
     try:
         imported = json.loads(path.read_text()).get("imported") if path.is_file() else None
     except (OSError, ValueError, AttributeError):
@@ -250,13 +201,9 @@ def run(args: argparse.Namespace) -> int:
         lock.close()
 
 
-def _run(args: argparse.Namespace, images: list[Path]) -> int:
-    from ..cli.main import main as stage_main
-
-    work: Path = args.workdir
-    state_path = work / "run.json"
-    state = json.loads(state_path.read_text()) if state_path.is_file() else {}
-    done: dict = state.get("stages", {})
+def _labels(args: argparse.Namespace, images: list[Path], work: WorkDir) -> tuple[Path, Path]:
+    """(the segmentation model, the folder of label images the project stage reads), checked before any stage
+    runs: a missing model or labels that fit no photo are refused now, not after the reconstruction."""
     model = args.model or DEFAULT_MODEL
     if args.truth_labels is None and not model.is_file():
         raise InputError(f"{model}: no segmentation model (train one with scripts/train_segmenter.py, or pass "
@@ -275,9 +222,13 @@ def _run(args: argparse.Namespace, images: list[Path]) -> int:
     if label_stems is not None and not label_stems & {p.stem for p in images}:
         raise InputError(f"{args.truth_labels}: no label image for any of the {len(images)} photos (they are "
                          f"<photo stem>.png, such as {images[0].stem}.png)")  # fmt: skip
-    masks = args.truth_labels or work / "masks"
+    return model, args.truth_labels or work.masks
 
-    reconstruct = ["reconstruct", str(args.images), "-o", str(work)]
+
+def _reconstruct_command(args: argparse.Namespace, work: WorkDir, imported: dict | None) -> list[str]:
+    """The reconstruct stage's command; with a reconstruction imported into WORKDIR, a refusal of reconstruct's
+    options (they would be ignored) and of an import without its dense cloud."""
+    reconstruct = ["reconstruct", str(args.images), "-o", str(work.root)]
     reconstruct_options = (("--geo", args.geo), ("--gcp", args.gcp), ("--max-image-size", args.max_image_size),
                            ("--dense-size", args.dense_size), ("--mapper", args.mapper), ("--workers", args.workers),
                            ("--fusion-memory", args.fusion_memory))  # fmt: skip
@@ -288,47 +239,101 @@ def _run(args: argparse.Namespace, images: list[Path]) -> int:
         reconstruct += ["--fusion-memory", str(_fusion_memory(args))]
     if args.strict_georef:
         reconstruct.append("--strict-georef")
-    imported = _imported(work)
     if imported is not None:
         # The user's own reconstruction (OpenDroneMap, Metashape, COLMAP) is the input here: running
         # reconstruct would replace it with ours without a word.
         given = [flag for flag, value in reconstruct_options if value is not None]
         if given:
-            raise InputError(f"{work / 'reconstruction.json'}: this work folder holds a reconstruction brought in by "
+            raise InputError(f"{work.reconstruction}: this work folder holds a reconstruction brought in by "
                              f"import-reconstruction, and {' and '.join(given)} (reconstruct's options) would be "
                              "ignored; leave them out, give them to import-reconstruction, or run in a new work "
                              "folder")  # fmt: skip
-        if not (work / "dense" / "fused.ply").is_file() or not (work / "sparse").is_dir():
-            raise InputError(f"{work / 'dense' / 'fused.ply'}: the reconstruction imported here has no dense cloud "
-                             "(or its sparse/ is gone); import it again with --cloud DENSE.ply|.las|.laz, or run in "
-                             "a new work folder to reconstruct from the images")  # fmt: skip
+        if not work.fused.is_file() or not work.sparse.is_dir():
+            raise InputError(f"{work.fused}: the reconstruction imported here has no dense cloud (or its "
+                             f"{WorkDir.SPARSE}/ is gone); import it again with --cloud DENSE.ply|.las|.laz, or run "
+                             "in a new work folder to reconstruct from the images")  # fmt: skip
+    return reconstruct
+
+
+Stage = tuple[str, list[str] | None, list[Path]]  # name, command (None: not run), inputs
+
+
+def _stages(args: argparse.Namespace, work: WorkDir, model: Path, masks: Path, reconstruct: list[str]) -> list[Stage]:
     segment_size = ["--size", str(args.segment_size)] if isinstance(args.segment_size, int) else []
-    stages: list[tuple[str, list[str] | None, list[Path]]] = [
+    return [
         ("reconstruct", reconstruct, [args.images] + [p for p in (args.geo, args.gcp) if p is not None]),
         ("segment", None if args.truth_labels else ["segment", str(args.images), "-o", str(masks), "--model",
                                                      str(model)] + segment_size, [args.images, model]),  # fmt: skip
-        ("project", ["project", str(work / "dense" / "fused.ply"), "--model", str(work / "sparse"), "--labels",
-                     str(masks), "-o", str(work / "labelled.ply")], [work / "dense" / "fused.ply", masks]),  # fmt: skip
-        ("measure", ["measure", str(work / "labelled.ply"), "-o", str(work)], [work / "labelled.ply"]),
-        ("risk", ["risk", str(work), "--model", args.risk_model] + (["--wind", args.wind] if args.wind else []),
-         [work / "measured.ply"]),  # fmt: skip
-        ("render", [sys.executable, "-m", RENDER_MODULE, str(work / "risk.ply"), "-o",
-                    str(work / "renders"), "--resolution", "960x600", "--samples", "4"] if args.render else None,
-         [work / "risk.ply"]),  # fmt: skip
-        ("export", ["export", str(work)], [work / "risk.ply"]),
-        ("report", ["report", str(work)], [work / "debris.csv", work / "renders"]),
+        ("project", ["project", str(work.fused), "--model", str(work.sparse), "--labels", str(masks), "-o",
+                     str(work.labelled)], [work.fused, masks]),  # fmt: skip
+        ("measure", ["measure", str(work.labelled), "-o", str(work.root)], [work.labelled]),
+        ("risk", ["risk", str(work.root), "--model", args.risk_model] + (["--wind", args.wind] if args.wind else []),
+         [work.measured]),  # fmt: skip
+        ("render", [sys.executable, "-m", RENDER_MODULE, str(work.risk), "-o", str(work.renders), "--resolution",
+                    "960x600", "--samples", "4"] if args.render else None, [work.risk]),  # fmt: skip
+        ("export", ["export", str(work.root)], [work.risk]),
+        ("report", ["report", str(work.root)], [work.debris_table, work.renders]),
     ]
+
+
+def _run_stage(name: str, command: list[str], tag: str, state: dict, timings: dict, memory: dict) -> bool:
+    """Run one stage's command, watching its memory; whether it finished. A render that fails is no failure
+    of the run: state says why (export and report go on without renders) and a rerun tries it again."""
+    from ..cli.main import main as stage_main
+
+    began = time.perf_counter()
+    last_error = ""
+    with MemoryWatch() as watch:
+        if command[0] == sys.executable:
+            code, last_error = _run_process(command)
+        else:
+            code = stage_main(command)
+    if isinstance(sys.stderr, LineProgress):
+        sys.stderr.reset()
+    if code == 130 or code == -2:
+        raise KeyboardInterrupt  # the stage was interrupted: stop the run the same way
+    memory[name] = watch.record()
+    if code != 0 and name == "render":
+        # The renders are a view of the results, not a result: export and report go on without
+        # them and say why; a rerun tries the render again.
+        said = f" ({last_error})" if code > 0 and last_error else ""  # the script's own one-line error
+        state["renders_missing"] = f"the render stage failed: {describe_exit(code, watch)}{said}"
+        print(f"debris-twin run: warning: {state['renders_missing']}; going on to export and report without "
+              "renders", file=sys.stderr, flush=True)  # fmt: skip
+        timings[name] = round(time.perf_counter() - began, 2)
+        return False
+    if code != 0:
+        raise DebrisTwinError(f"stage {name} failed: {describe_exit(code, watch)}; fix it and rerun: finished "
+                              "stages are kept")  # fmt: skip
+    if name == "render":
+        state.pop("renders_missing", None)
+    timings[name] = round(time.perf_counter() - began, 2)
+    peak = f", {watch.stage_peak / GB:.1f} GB at most" if watch.stage_peak else ""
+    print(f"{tag}: done in {_duration(timings[name])}{peak}", flush=True)
+    return True
+
+
+def _run(args: argparse.Namespace, images: list[Path]) -> int:
+    """The stages in turn, each skipped when it is current (pipeline/provenance); one that runs makes every
+    later one run too, since they read what it is about to rewrite (and risk rewrites measure's table)."""
+    work = WorkDir(args.workdir)
+    state = json.loads(work.run_record.read_text()) if work.run_record.is_file() else {}
+    done: dict = state.get("stages", {})
+    model, masks = _labels(args, images, work)
+    imported = _imported(work.root)
+    stages = _stages(args, work, model, masks, _reconstruct_command(args, work, imported))
     timings = state.get("timings", {})
     memory: dict = state.get("stage_memory", {})  # per stage: its processes' peak and the machine's, in GB
     digests: dict = state.get("input_digests", {})
-    places = {"<workdir>": work, "<images>": args.images, "<model>": model, "<labels>": masks,
+    steps = Steps(DictRecords(done), digests)
+    places = {"<workdir>": work.root, "<images>": args.images, "<model>": model, "<labels>": masks,
               "<python>": Path(sys.executable)}  # fmt: skip
     places.update({f"<{name}>": path for name, path in (("geo", args.geo), ("gcp", args.gcp)) if path is not None})
     code_digest = _code_digest()
 
     def save_state() -> None:  # after every stage, so that an interrupted run resumes after the last one
         state.update(stages=done, timings=timings, stage_memory=memory, input_digests=digests)
-        with atomic_write(state_path, "w") as handle:
+        with atomic_write(work.run_record, "w") as handle:
             json.dump(state, handle, indent=2)
 
     # Known before any stage runs, so that the report stage can say what labelled the images.
@@ -338,73 +343,43 @@ def _run(args: argparse.Namespace, images: list[Path]) -> int:
             if name == "render":
                 state.pop("renders_missing", None)  # not asked for: nothing to explain
             continue
-        outputs = OUTPUTS[name](work, masks)
+        outputs = OUTPUTS[name](work.root, masks)
+        tag = f"[{number}/{len(stages)}] {name}"
         if name == "reconstruct" and imported is not None:
             # Its key is what was imported: importing again (another cloud) makes the later stages run.
-            signature = _signature("imported", _stamp(outputs + [work / "reconstruction.json"], digests))
-            record = done.get(name)
-            if isinstance(record, dict) and record.get("key") == signature:
-                print(f"[{number}/{len(stages)}] {name}: up to date (imported)", flush=True)
+            key = digest("imported", content_stamp(outputs + [work.reconstruction], digests))
+            if steps.current(name, key) is not None:
+                print(f"{tag}: up to date (imported)", flush=True)
                 continue
             for later, *_ in stages[number - 1 :]:
-                done.pop(later, None)
-            print(f"[{number}/{len(stages)}] {name}: the reconstruction imported from {imported.get('model')} "
-                  "is used as it is", flush=True)  # fmt: skip
+                steps.forget(later)
+            print(f"{tag}: the reconstruction imported from {imported.get('model')} is used as it is", flush=True)
             timings[name] = 0.0
-            done[name] = {"key": signature, "outputs": _signature(_stamp(outputs, digests)), "imported": True}
+            steps.record(name, key, outputs, check_outputs=True, imported=True)
             save_state()
             continue
         if name == "segment" and args.segment_size == "auto":
             # Known only once the reconstruction has run; the key holds the value, so a rerun of
             # reconstruct that leaves the ground sample alone does not segment again.
-            ground = _ground_sample(work)
+            ground = _ground_sample(work.root)
             command = command + (["--ground-sample", f"{ground:.5f}"] if ground else [])
-        signature = _signature(_portable(command, places), _stamp([p for p in inputs if p.exists()], digests),
-                               code_digest)
-        record = done.get(name)
-        if (isinstance(record, dict) and record.get("key") == signature and all(p.exists() for p in outputs)
-                and record.get("outputs") == _signature(_stamp(outputs, digests))):  # fmt: skip
-            print(f"[{number}/{len(stages)}] {name}: up to date", flush=True)
+        # The key as checked before the stage runs: a stage does not write its own inputs.
+        key = digest(portable(command, places), content_stamp([p for p in inputs if p.exists()], digests), code_digest)
+        if steps.current(name, key, outputs, check_outputs=True) is not None:
+            print(f"{tag}: up to date", flush=True)
             continue
-        # Whatever comes after reads what this stage is about to rewrite (and risk rewrites measure's
-        # table), so it runs again even where the new files come out the same.
         for later, *_ in stages[number - 1 :]:
-            done.pop(later, None)
-        print(f"[{number}/{len(stages)}] {name}", flush=True)
-        began = time.perf_counter()
-        last_error = ""
-        with MemoryWatch() as watch:
-            if command[0] == sys.executable:
-                code, last_error = _run_process(command)
-            else:
-                code = stage_main(command)
-        if isinstance(sys.stderr, LineProgress):
-            sys.stderr.reset()
-        if code == 130 or code == -2:
-            raise KeyboardInterrupt  # the stage was interrupted: stop the run the same way
-        memory[name] = watch.record()
-        if code != 0 and name == "render":
-            # The renders are a view of the results, not a result: export and report go on without
-            # them and say why; a rerun tries the render again.
-            said = f" ({last_error})" if code > 0 and last_error else ""  # the script's own one-line error
-            state["renders_missing"] = f"the render stage failed: {describe_exit(code, watch)}{said}"
-            print(f"debris-twin run: warning: {state['renders_missing']}; going on to export and report without "
-                  "renders", file=sys.stderr, flush=True)  # fmt: skip
-            timings[name] = round(time.perf_counter() - began, 2)
-            save_state()
-            continue
-        if code != 0:
-            raise DebrisTwinError(f"stage {name} failed: {describe_exit(code, watch)}; fix it and rerun: finished "
-                                  "stages are kept")  # fmt: skip
-        if name == "render":
-            state.pop("renders_missing", None)
-        timings[name] = round(time.perf_counter() - began, 2)
-        peak = f", {watch.stage_peak / GB:.1f} GB at most" if watch.stage_peak else ""
-        print(f"[{number}/{len(stages)}] {name}: done in {_duration(timings[name])}{peak}", flush=True)
-        # The key as checked before the stage ran: a stage does not write its own inputs.
-        done[name] = {"key": signature, "outputs": _signature(_stamp([p for p in outputs if p.exists()], digests))}
+            steps.forget(later)
+        print(tag, flush=True)
+        if _run_stage(name, command, tag, state, timings, memory):
+            steps.record(name, key, outputs, check_outputs=True)
         save_state()
+    return _finish(args, images, work, state, timings, digests)
 
+
+def _finish(args: argparse.Namespace, images: list[Path], work: WorkDir, state: dict, timings: dict,
+            digests: dict) -> int:  # fmt: skip
+    """run.json's record of the whole run (options, versions, totals, the images' checksums), and the last word."""
     versions = {"debris-twin": __version__}
     for package in ("numpy", "pycolmap", "onnxruntime", "scipy", "plyfile", "laspy", "bpy"):
         try:
@@ -416,13 +391,13 @@ def _run(args: argparse.Namespace, images: list[Path]) -> int:
         versions=versions,
         peak_memory_mib=round(_peak_mib(), 1),
         total_s=round(sum(timings.values()), 1),
-        input_checksums=_checksums(images),
+        input_checksums={p.name: file_digest(p, digests) for p in images},
         input_digests={k: v for k, v in digests.items() if Path(k).exists()},  # not files since moved away
     )
-    with atomic_write(state_path, "w") as handle:
+    with atomic_write(work.run_record, "w") as handle:
         json.dump(state, handle, indent=2)
-    print(f"done in {state['total_s']} s: {work / 'report.html'}, {work / 'debris.csv'}, {work / 'site.laz'}, "
-          f"{work / 'objects.geojson'}")  # fmt: skip
+    print(f"done in {state['total_s']} s: {work.report}, {work.debris_table}, {work.site_cloud}, "
+          f"{work.objects_geojson}")  # fmt: skip
     if state.get("renders_missing"):
         print(f"debris-twin run: warning: no renders: {state['renders_missing']} (the report says so)",
               file=sys.stderr)  # fmt: skip

@@ -2,7 +2,8 @@
 
 Memory is sampled from /proc (Linux), so the figure for a stage includes the worker processes it
 starts (the stereo's pool, Blender), which the process's own ru_maxrss leaves out; where /proc is
-missing the figures are left out, not the run. Progress: the stages' tqdm bars redraw one line,
+missing the figures are left out, not the run. Watches nest: reconstruct watches each of its steps
+inside the watch `run` keeps on the whole stage (see MemoryWatch). Progress: the stages' tqdm bars redraw one line,
 which a log file gets as one endless line or, since tqdm turns itself off where stderr is not a
 terminal, not at all; `LineProgress` gives a log one line per few percent instead.
 """
@@ -17,6 +18,8 @@ import threading
 import time
 from pathlib import Path
 from typing import IO
+
+from ..pipeline.workdir import WorkDir
 
 GB = 1024**3
 
@@ -66,8 +69,17 @@ def tree_rss(pid: int | None = None) -> float | None:
     return float(total)
 
 
+_NESTING = threading.Lock()
+_open_watches = 0
+
+
 class MemoryWatch:
-    """Peaks while a block runs: this process with its descendants, and the machine's memory in use."""
+    """Peaks while a block runs: this process with its descendants, and the machine's memory in use.
+
+    The outermost watch also has this process's own peak exactly, from the kernel's high-water mark
+    (VmHWM), which it resets as it starts. A watch inside another one leaves the mark alone, or the
+    outer watch would read the peak since the inner one started instead of its own: it has samples only.
+    """
 
     def __init__(self, interval: float = 0.2) -> None:
         self.interval = interval
@@ -76,6 +88,7 @@ class MemoryWatch:
         self.machine_total: float | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._outermost = False
 
     def sample(self) -> None:
         rss = tree_rss()
@@ -91,19 +104,30 @@ class MemoryWatch:
             self.sample()
 
     def __enter__(self) -> MemoryWatch:
-        try:  # this process's own peak from here on, exactly (Linux 4.0+: "5" resets VmHWM)
-            Path("/proc/self/clear_refs").write_text("5")
-        except OSError:
-            pass
+        global _open_watches
+        with _NESTING:
+            self._outermost = _open_watches == 0
+            _open_watches += 1
+        if self._outermost:
+            try:  # this process's own peak from here on, exactly (Linux 4.0+: "5" resets VmHWM)
+                Path("/proc/self/clear_refs").write_text("5")
+            except OSError:
+                pass
         self.sample()
         self._thread = threading.Thread(target=self._loop, daemon=True)
         self._thread.start()
         return self
 
     def __exit__(self, *exc: object) -> None:
+        global _open_watches
         self._stop.set()
         if self._thread is not None:
             self._thread.join()
+        self.sample()
+        with _NESTING:
+            _open_watches -= 1
+        if not self._outermost:
+            return
         # A peak between two samples: this process's own is known exactly, its workers' are not.
         try:
             status = Path("/proc/self/status").read_text()
@@ -233,7 +257,7 @@ def renders_missing(workdir: Path) -> str | None:
     import json
 
     try:
-        reason = json.loads((Path(workdir) / "run.json").read_text()).get("renders_missing")
+        reason = json.loads(WorkDir(workdir).run_record.read_text()).get("renders_missing")
     except (OSError, ValueError, AttributeError):
         return None
     return str(reason) if reason else None
