@@ -435,3 +435,34 @@ def test_eight_bit_model_labels_as_the_float_one_and_keeps_its_offsets(tmp_path,
     with pytest.raises(SystemExit, match="already quantized"):
         quantize.main()
     assert not (tmp_path / "again.onnx").exists()
+
+
+def test_photos_in_subfolders_get_masks_where_project_finds_them(tmp_path, capsys):
+    """reconstruct takes the photos of every subfolder (COLMAP names them north/0000.png), and so does segment:
+    their masks keep the photo's relative path, which project looks up first for that view, so two flights
+    with the same photo names in two folders label the cloud each with its own masks."""
+    from debris_twin.io.cameras import Camera, View, look_at
+    from debris_twin.stages.project import project_labels
+
+    images = tmp_path / "images"
+    for folder, colour in (("north", (230, 20, 20)), ("south", (20, 230, 20))):  # class 1, class 2
+        (images / folder).mkdir(parents=True)
+        cv2.imwrite(str(images / folder / "0000.png"), np.full((64, 96, 3), colour[::-1], np.uint8))
+    cv2.imwrite(str(images / "top.png"), cv2.cvtColor(_blocks(), cv2.COLOR_RGB2BGR))
+    model = _linear_model(tmp_path, metadata={**IDENTITY_META, "input_size": 96})
+    masks = tmp_path / "masks"
+    assert main(["segment", str(images), "-o", str(masks), "--model", str(model)]) == 0
+    assert "segmented 3 images" in capsys.readouterr().out
+    assert sorted(p.relative_to(masks).as_posix() for p in masks.rglob("*.png")) == [
+        "north/0000.png", "south/0000.png", "top.png"]  # fmt: skip
+    assert sorted(json.loads((masks / "segment.json").read_text())["made_from"]) == ["north/0000", "south/0000", "top"]
+    assert main(["segment", str(images), "-o", str(masks), "--model", str(model)]) == 0
+    assert "segmented 0 images, reused 3" in capsys.readouterr().out
+
+    camera = Camera("SIMPLE_PINHOLE", 96, 64, (80.0, 48.0, 32.0))
+    R, t = look_at((0.0, 0.0, 10.0), (0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0))
+    xy = np.stack(np.meshgrid(np.linspace(-2, 2, 9), np.linspace(-1, 1, 5)), axis=-1).reshape(-1, 2)
+    xyz = np.column_stack([xy, np.zeros(len(xy))])
+    for name, expected in (("north/0000.png", 1), ("south/0000.png", 2)):
+        projection = project_labels(xyz, [View(name, camera, R, t)], masks, occlusion="none")
+        assert projection.views_used == [name] and set(projection.labels.tolist()) == {expected}

@@ -14,11 +14,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "segment",
         help="label every pixel of every image with a debris class (ONNX Runtime)",
-        description="Segment every image of IMAGES_DIR into the classes of the class table. Writes "
-        "MASKDIR/<stem>.png (uint8 class ids) and, with --probs, MASKDIR/<stem>.npz (float16 C x H x W). "
+        description="Segment every image of IMAGES_DIR (and of its subfolders, as reconstruct) into the classes of "
+        "the class table. Writes MASKDIR/<stem>.png (uint8 class ids) and, with --probs, MASKDIR/<stem>.npz (float16 "
+        "C x H x W); a photo in a subfolder gets its mask in the same subfolder of MASKDIR. "
         "Images already done with the same model and options are skipped, so an interrupted run resumes.",
     )
-    p.add_argument("images", type=Path, help="folder of images")
+    p.add_argument("images", type=Path, help="folder of images (subfolders included)")
     p.add_argument("-o", "--outdir", type=Path, required=True, help="mask folder")
     p.add_argument("--model", type=Path, default=None, help=f"ONNX model (default: the shipped {DEFAULT_MODEL.name})")
     p.add_argument("--probs", action="store_true", help="also write class probabilities")

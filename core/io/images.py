@@ -184,7 +184,8 @@ def read_image_info(path: Path, name: str) -> ImageInfo:
 
 
 def list_image_files(folder: Path) -> list[str]:
-    """Image file names under `folder` (recursive), relative with '/' separators, sorted."""
+    """Image file names under `folder` (recursive), relative with '/' separators, sorted: the one listing of a
+    survey's photos, for reconstruct, segment and run alike (hidden files and folders left out)."""
     names = []
     for root, dirs, files in os.walk(folder):
         dirs[:] = sorted(d for d in dirs if not d.startswith("."))
@@ -194,14 +195,21 @@ def list_image_files(folder: Path) -> list[str]:
     return sorted(names)
 
 
-def scan_images(folder: str | os.PathLike[str], progress: bool = False) -> tuple[list[ImageInfo], list[Rejected]]:
-    """All usable images in a folder and the rejected ones with why; InputError if there is nothing."""
+def list_images(folder: str | os.PathLike[str]) -> list[Path]:
+    """The paths of `list_image_files(folder)`; InputError when the folder is missing or holds no image."""
     folder = Path(folder)
     if not folder.is_dir():
         raise InputError(f"{folder}: no such image folder")
     names = list_image_files(folder)
     if not names:
         raise InputError(f"{folder}: no images (looked for {', '.join(IMAGE_SUFFIXES)})")
+    return [folder / name for name in names]
+
+
+def scan_images(folder: str | os.PathLike[str], progress: bool = False) -> tuple[list[ImageInfo], list[Rejected]]:
+    """All usable images in a folder and the rejected ones with why; InputError if there is nothing."""
+    folder = Path(folder)
+    names = [path.relative_to(folder).as_posix() for path in list_images(folder)]
     from tqdm import tqdm
 
     good, bad = [], []

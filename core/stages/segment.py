@@ -22,16 +22,17 @@ import math
 import os
 import sys
 from dataclasses import dataclass, field
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 import numpy as np
 
 from ..errors import InputError
 from ..io.atomic import atomic_write
+from ..io.images import list_images  # the one listing of a survey's photos; run imports it from here
 from ..io.tables import ClassTable
+from ..pipeline.workdir import WorkDir
 
 METADATA_KEY = "debris_twin"
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff")
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "models" / "segmenter.onnx"
@@ -235,15 +236,6 @@ def stated_accuracy(metadata: dict) -> dict | None:
     return None
 
 
-def list_images(folder: Path) -> list[Path]:
-    if not folder.is_dir():
-        raise InputError(f"{folder}: no such folder of images")
-    images = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
-    if not images:
-        raise InputError(f"{folder}: no images ({', '.join(IMAGE_SUFFIXES)})")
-    return images
-
-
 def read_rgb(path: Path) -> np.ndarray | None:
     """The photo's pixels as stored. OpenCV would turn a photo by its EXIF orientation tag; COLMAP's
     cameras are in the stored pixel grid, and a turned mask would label the cloud through the wrong
@@ -292,8 +284,10 @@ def segment_folder(
 
     `size` fixes the network's long side; without it, `ground_sample` (m per photo pixel) picks it
     per image from the model's calibrated scale (`long_side_for_ground`), else the model's input size.
+    The images are those reconstruct uses (io/images.py `list_images`, subfolders included); a photo's
+    mask has its path relative to `images_dir`, with .png for its suffix (sub/0001.jpg: sub/0001.png),
+    which is where project looks first for the view COLMAP names sub/0001.jpg.
     """
-    import cv2
     from tqdm import tqdm
 
     images = list_images(images_dir)
@@ -305,13 +299,8 @@ def segment_folder(
             print(f"debris-twin segment: warning: {model.path.name} states no calibrated ground per network pixel; "
                   f"--ground-sample is ignored and it runs at its input size ({model.input_size} px)",
                   file=sys.stderr)  # fmt: skip
-    state_path = out_dir / "segment.json"
-    previous = {}
-    if state_path.is_file():
-        try:
-            previous = json.loads(state_path.read_text())
-        except ValueError:
-            previous = {}
+    state_path = out_dir / WorkDir.SEGMENT_RECORD
+    previous = _read_record(state_path)
     # A mask is reused only for the photo it was made from: same run options and the same file
     # contents. A folder of photos replaced under the same names (a second flight) must not keep the
     # first flight's masks. Masks made before digests were kept have none and are made again.
@@ -326,16 +315,18 @@ def segment_folder(
     skipped_bad, done, reused = [], 0, 0
     sides: dict[int, int] = {}
     for path in tqdm(images, desc="segment", unit="img", disable=None):
-        mask_path = out_dir / f"{path.stem}.png"
-        probs_path = out_dir / f"{path.stem}.npz"
+        name = path.relative_to(images_dir).as_posix()
+        stem = PurePosixPath(name).with_suffix("").as_posix()  # the key of its mask, in made_from too
+        mask_path = out_dir / f"{stem}.png"
+        probs_path = out_dir / f"{stem}.npz"
         digest = hashlib.sha1(path.read_bytes()).hexdigest()
-        if made_from.get(path.stem) == digest and mask_path.is_file() and (not probs or probs_path.is_file()):
+        if made_from.get(stem) == digest and mask_path.is_file() and (not probs or probs_path.is_file()):
             reused += 1
             continue
-        made_from.pop(path.stem, None)
+        made_from.pop(stem, None)
         rgb = read_rgb(path)
         if rgb is None:
-            skipped_bad.append(path.name)
+            skipped_bad.append(name)
             for stale in (mask_path, probs_path):  # made from another photo of that name
                 stale.unlink(missing_ok=True)
             continue
@@ -345,15 +336,8 @@ def segment_folder(
         shown = side or model.input_size
         sides[shown] = sides.get(shown, 0) + 1
         labels, p = segment_image(model, rgb, side, tile)
-        ok, encoded = cv2.imencode(".png", labels)
-        if not ok:
-            raise InputError(f"{mask_path}: could not encode the mask")
-        if probs:
-            with atomic_write(probs_path, "wb") as handle:
-                np.savez_compressed(handle, probs=p.astype(np.float16), class_ids=model.class_ids)
-        with atomic_write(mask_path, "wb") as handle:
-            handle.write(encoded.tobytes())
-        made_from[path.stem] = digest
+        _write_mask(mask_path, labels, probs_path if probs else None, p, model.class_ids)
+        made_from[stem] = digest
         done += 1
         save_journal()  # an interrupted run resumes from here
     summary = {
@@ -380,6 +364,31 @@ def segment_folder(
         print(f"debris-twin segment: warning: skipped {len(skipped_bad)} unreadable images: "
               f"{', '.join(skipped_bad[:10])}{' ...' if len(skipped_bad) > 10 else ''}", file=sys.stderr)  # fmt: skip
     return summary
+
+
+def _read_record(path: Path) -> dict:
+    """What the last run in a mask folder recorded (segment.json), {} when there is none or it is unreadable."""
+    if not path.is_file():
+        return {}
+    try:
+        return json.loads(path.read_text())
+    except ValueError:
+        return {}
+
+
+def _write_mask(mask_path: Path, labels: np.ndarray, probs_path: Path | None, probs: np.ndarray,
+                class_ids: np.ndarray) -> None:  # fmt: skip
+    """One photo's mask (PNG of class ids) and, with `probs_path`, its probabilities (float16), the mask last."""
+    import cv2
+
+    ok, encoded = cv2.imencode(".png", labels)
+    if not ok:
+        raise InputError(f"{mask_path}: could not encode the mask")
+    if probs_path is not None:
+        with atomic_write(probs_path, "wb") as handle:
+            np.savez_compressed(handle, probs=probs.astype(np.float16), class_ids=class_ids)
+    with atomic_write(mask_path, "wb") as handle:
+        handle.write(encoded.tobytes())
 
 
 def iou_per_class(predicted: np.ndarray, truth: np.ndarray, class_ids: list[int]) -> dict[int, float]:
