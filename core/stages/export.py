@@ -14,6 +14,7 @@ import json
 import math
 import os
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -21,8 +22,10 @@ import numpy as np
 from ..errors import InputError
 from ..geo.georef import LocalFrame, geodetic_from_utm, utm_from_geodetic, utm_zone_of_epsg
 from ..io.atomic import atomic_write
-from ..io.plyio import GeoOrigin, PointCloud
+from ..io.debris_table import read_table_for
+from ..io.plyio import GeoOrigin, PointCloud, read_ply
 from ..io.tables import ClassTable
+from ..pipeline.workdir import WorkDir
 
 ASPRS_UNCLASSIFIED = 1
 ASPRS_GROUND = 2
@@ -264,3 +267,31 @@ def write_geojson(path: str | os.PathLike[str], rows: list[dict], cloud: PointCl
     with atomic_write(path, "w") as handle:
         json.dump(collection, handle, indent=1)
     return len(features)
+
+
+@dataclass(frozen=True)
+class Exported:
+    """What `export_workdir` wrote."""
+
+    las: Path
+    points: int
+    epsg: int
+    geojson: Path
+    objects: int
+
+
+def export_workdir(workdir: str | os.PathLike[str], classes: ClassTable, las: str | os.PathLike[str] | None = None,
+                   geojson: str | os.PathLike[str] | None = None) -> Exported:  # fmt: skip
+    """The LAS/LAZ and GeoJSON of a work dir after measure (and risk): of risk.ply where there is one, else of
+    measured.ply, with the table checked to belong to it before anything is written."""
+    work = WorkDir(workdir)
+    source = work.risk if work.risk.is_file() else work.measured
+    if not source.is_file():
+        raise InputError(f"{work.root}: no {WorkDir.RISK} or {WorkDir.MEASURED} (run `debris-twin measure` first)")
+    cloud = read_ply(source)
+    rows = read_table_for(work.debris_table, cloud.meta, source)  # before anything is written
+    las_path = Path(las) if las is not None else work.site_cloud
+    geojson_path = Path(geojson) if geojson is not None else work.objects_geojson
+    summary = write_las(las_path, cloud, classes, str(source))
+    n = write_geojson(geojson_path, rows, cloud, str(source))
+    return Exported(las_path, summary["points"], summary["epsg"], geojson_path, n)
