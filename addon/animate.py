@@ -17,7 +17,8 @@ import bpy
 
 from ..core.errors import InputError
 from . import cloud as cloudmod
-from . import nodes, scales, scene
+from . import nodes, scene
+from .io import scales
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,8 @@ import bpy
 
 from ..core.errors import InputError
 from ..core.io import plyio, tables
-from . import cloudprep, nodes, scales
+from . import nodes
+from .io import cloudprep, scales
 
 SHAPE_INDEX = {"DISC": 0, "SPHERE": 1}
 DEFAULT_CATEGORY = 3  # the first "major hurricane" category on the Saffir-Simpson scale

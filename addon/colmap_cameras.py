@@ -7,7 +7,7 @@ from pathlib import Path
 import bpy
 from mathutils import Matrix
 
-from . import colmap
+from .io import colmap
 
 COLLECTION = "DebrisTwin COLMAP cameras"
 SENSOR_MM = 36.0

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import bpy
 
-from . import cloudprep, scales
+from .io import cloudprep, scales
 
 GROUP_NAME = "DebrisTwin Cloud"
 MATERIAL_NAME = "DebrisTwin Points"

@@ -16,9 +16,10 @@ import bpy
 
 from ..core.errors import InputError
 from ..core.io.atomic import atomic_write
-from . import animate, cloudprep, nodes, scales, scene
+from . import animate, nodes, scene
 from . import cloud as cloudmod
 from . import render as rendermod
+from .io import cloudprep, scales
 
 VIEWS = ("TOP", "OBLIQUE")
 ANIMATIONS = ("CATEGORIES", "CLASSES", "ORBIT")

@@ -69,7 +69,8 @@ def run(args: argparse.Namespace) -> int:
     import bpy
 
     from . import cloud as cloudmod
-    from . import cloudprep, gpu, pipeline
+    from . import gpu, pipeline
+    from .io import cloudprep
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
     sc = bpy.context.scene

@@ -14,7 +14,8 @@ from dataclasses import dataclass
 import bpy
 from mathutils import Matrix, Vector
 
-from . import framing, nodes, scales
+from . import nodes
+from .io import framing, scales
 
 CAMERA_NAME = "DebrisTwin Camera"
 PIVOT_NAME = "DebrisTwin Orbit"

@@ -13,8 +13,9 @@ from bpy.props import EnumProperty, FloatProperty, IntProperty, PointerProperty,
 from bpy_extras.io_utils import ImportHelper
 
 from ..core.errors import DebrisTwinError
-from . import animate, cloudprep, colmap_cameras, nodes, pipeline, scales, scene
+from . import animate, colmap_cameras, nodes, pipeline, scene
 from . import cloud as cloudmod
+from .io import cloudprep, scales
 
 MODE_ITEMS = [
     ("CLASS", "Class", "Class-table colours", 0),

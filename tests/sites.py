@@ -23,8 +23,10 @@ def brighton_beach() -> Path | None:
 
 
 def site_module(name: str):  # noqa: ANN201 (a module of the extension's package)
-    """addon.site.<name> under the package name scripts/make_site.py loads the extension with."""
+    """A module of the synthetic sites under the package name scripts/make_site.py loads the extension
+    with: addon.site.<name> (Blender glue) or addon.io.site.<name> (Blender-free)."""
     import importlib
+    import importlib.util
     import sys
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
@@ -33,7 +35,8 @@ def site_module(name: str):  # noqa: ANN201 (a module of the extension's package
     finally:
         sys.path.pop(0)
     make_site.load_extension()
-    return importlib.import_module(f"{make_site.PACKAGE}.addon.site.{name}")
+    glue, free = (f"{make_site.PACKAGE}.addon.{where}.{name}" for where in ("site", "io.site"))
+    return importlib.import_module(glue if importlib.util.find_spec(glue) else free)
 
 
 def standard_objects(seed: int = 1) -> list[SiteObject]:

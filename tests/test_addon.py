@@ -44,9 +44,9 @@ def _mod(name: str):
 
 cloudmod = _mod("addon.cloud")
 nodes = _mod("addon.nodes")
-scales = _mod("addon.scales")
+scales = _mod("addon.io.scales")
 scenemod = _mod("addon.scene")
-framing = _mod("addon.framing")
+framing = _mod("addon.io.framing")
 animate = _mod("addon.animate")
 rendermod = _mod("addon.render")
 colmap_cameras = _mod("addon.colmap_cameras")

@@ -320,4 +320,4 @@ def test_the_extension_zip_carries_the_texture_tiles(tmp_path):
     names = set(zipfile.ZipFile(zip_path).namelist())
     tiles = ("asphalt.jpg", "grass.jpg", "gravel.jpg", "NOTICE.md", "LICENSE")
     assert {f"addon/site/textures/{n}" for n in tiles} <= names
-    assert {"addon/site/negatives.py", "addon/site/effects.py", "core/site_extras.py"} <= names
+    assert {"addon/io/site/negatives.py", "addon/site/effects.py", "core/synth/site_extras.py"} <= names

@@ -18,7 +18,7 @@ sys.path.insert(0, str(ROOT / "scripts"))
 from blender_entry import PACKAGE, load_extension  # noqa: E402
 
 load_extension()
-cloudprep = importlib.import_module(f"{PACKAGE}.addon.cloudprep")
+cloudprep = importlib.import_module(f"{PACKAGE}.addon.io.cloudprep")
 plyio = importlib.import_module(f"{PACKAGE}.core.io.plyio")
 
 

@@ -192,7 +192,7 @@ def test_exr_zip_predictor_round_trip():
 
     sys.path.pop(0)
     make_site.load_extension()
-    exr = importlib.import_module(f"{make_site.PACKAGE}.addon.site.exr")
+    exr = importlib.import_module(f"{make_site.PACKAGE}.addon.io.site.exr")
     raw = np.random.default_rng(1).integers(0, 256, 1000).astype(np.uint8)
     # EXR's encoder: split even and odd bytes, then store byte differences + 128.
     t = np.concatenate([raw[0::2], raw[1::2]]).astype(np.int16)

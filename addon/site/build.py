@@ -8,9 +8,9 @@ import bpy
 import numpy as np
 from mathutils import Matrix, Vector
 
+from ..io.site.geometry import Mesh
+from ..io.site.layout import GROUND_ID, Placed, Site
 from . import materials
-from .geometry import Mesh
-from .layout import GROUND_ID, Placed, Site
 
 COLLECTION = "DebrisTwin Site"
 CAMERA = "drone_camera"

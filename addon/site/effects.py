@@ -1,6 +1,6 @@
 """A consumer drone camera's flaws on a rendered photo: vignetting, sensor noise, motion blur, haze.
 
-The spec's [camera_effects] (core/site_extras.py) turns them on; all are off by default, and then the
+The spec's [camera_effects] (core/synth/site_extras.py) turns them on; all are off by default, and then the
 render's JPEG is the photo, exactly as before. With any of them on, the render is saved losslessly
 (PNG), these effects are applied in numpy, and the photo is written once as JPEG at the spec's
 `render.jpeg_quality` (JPEG artefacts being the last flaw). Each view draws its noise from its own

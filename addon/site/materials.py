@@ -276,7 +276,7 @@ PRESETS = {
     "soil": _soil,
     "fence_post": lambda g: _metal(g, (0.6, 0.62, 0.63), 0.2, 0.7, 2.0),
     "fence_screen": _fabric,
-    # Hard negatives (addon/site/negatives.py).
+    # Hard negatives (addon/io/site/negatives.py).
     "precast": lambda g: _precast(g, (0.5, 0.5, 0.48), (0.74, 0.73, 0.7)),
     "precast_inside": lambda g: _precast(g, (0.12, 0.12, 0.115), (0.24, 0.235, 0.225)),
     "iron": lambda g: _metal(g, (0.07, 0.07, 0.07), 0.6, 0.5, 4.0),

@@ -25,8 +25,9 @@ from ...core.io.atomic import atomic_write
 from ...core.io.plyio import GeoOrigin, PointCloud, make_points
 from ...core.io.tables import load_classes
 from ...core.synth.site_spec import SiteSpec, load_spec
-from . import build, effects, flight, render, truth
-from .layout import Site, build_site
+from ..io.site import flight, truth
+from ..io.site.layout import Site, build_site
+from . import build, effects, render
 
 STREAM_GPS = 6
 WORK = ".work"

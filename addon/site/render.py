@@ -9,7 +9,7 @@ filter only adds jitter. Depth in Cycles is the distance along the optical axis 
 cameras (z in the camera frame), which is what the truth depth maps hold.
 
 The passes come out of a multilayer EXR written by the render itself (no compositor, so the same
-code runs on Blender 4.2 to 5.x) and are read with addon/site/exr.py.
+code runs on Blender 4.2 to 5.x) and are read with addon/io/site/exr.py.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import numpy as np
 
 from ...core.synth.site_spec import RenderSpec
 from ..gpu import use_gpu
-from . import exr
+from ..io.site import exr
 
 NO_HIT_DEPTH = 1e9  # Cycles writes 1e10 where a ray leaves the scene
 

@@ -12,9 +12,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..core.errors import InputError
-from ..core.io.plyio import PointCloud
-from ..core.io.tables import ClassTable
+from ...core.errors import InputError
+from ...core.io.plyio import PointCloud
+from ...core.io.tables import ClassTable
 from . import scales
 
 # Names Blender gives a meaning of its own on meshes; a PLY property with one of these is renamed.

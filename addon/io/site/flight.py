@@ -14,9 +14,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ...core.errors import InputError
-from ...core.io.cameras import look_at
-from ...core.synth.site_spec import SiteSpec
+from ....core.errors import InputError
+from ....core.io.cameras import look_at
+from ....core.synth.site_spec import SiteSpec
 
 
 @dataclass(frozen=True)

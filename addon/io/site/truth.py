@@ -14,10 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ...core.geo import envelope
-from ...core.io.atomic import atomic_write
-from ...core.io.plyio import PointCloud, write_ply
-from ...core.io.tables import ClassTable
+from ....core.geo import envelope
+from ....core.io.atomic import atomic_write
+from ....core.io.plyio import PointCloud, write_ply
+from ....core.io.tables import ClassTable
 from .flight import Intrinsics, Shot
 from .layout import GROUND_ID, Site
 

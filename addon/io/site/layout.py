@@ -10,7 +10,7 @@ flattened to that plane (a pad, as on a graded site), so objects neither float n
 2.5D envelope is measured from the ground they stand on.
 
 Ids (the render's pass index): 1 is the ground, then debris, then background clutter, then the hard
-negatives (addon/site/negatives.py, background too); 0 is nothing.
+negatives (negatives.py, background too); 0 is nothing.
 """
 
 from __future__ import annotations
@@ -20,8 +20,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ...core.errors import InputError
-from ...core.synth.site_spec import SCHEDULE_40, W_SHAPES, SiteSpec
+from ....core.errors import InputError
+from ....core.synth.site_spec import SCHEDULE_40, W_SHAPES, SiteSpec
 from . import flight as flightmod
 from . import geometry as geo
 from . import negatives as negmod

@@ -19,8 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ...core.errors import InputError
-from ...core.synth.site_spec import SiteSpec
+from ....core.errors import InputError
+from ....core.synth.site_spec import SiteSpec
 from . import geometry as geo
 
 STREAM_NEGATIVES, STREAM_NEGATIVE_SHAPES = 11, 12

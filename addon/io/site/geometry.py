@@ -3,7 +3,7 @@
 Frame: x along the object's length, y across, z up from the plane it rests on (z = 0), centred on
 its plan footprint. Every mesh is closed and faces outward (unions of closed parts that touch but do
 not overlap), so its solid volume follows from the divergence theorem and its 2.5D envelope from
-rasterising it from above (core/envelope.py). Per face: a material slot, smooth shading or not, and
+rasterising it from above (core/geo/envelope.py). Per face: a material slot, smooth shading or not, and
 `part`, a number in [0, 1) per part (one sheet, one pipe) that the materials use to vary tint.
 """
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.errors import InputError
+from ...core.errors import InputError
 
 # COLMAP's camera models: id -> (name, number of parameters).
 MODELS = {
