@@ -69,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
     import bpy
 
     from . import cloud as cloudmod
-    from . import gpu, pipeline
+    from . import gpu, render_job
     from .io import cloudprep
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
@@ -91,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
               f"{100 * obj['dt_thinned_to_m']:.1f} cm cube (at most {why})")  # fmt: skip
     animation = args.animation.upper() if args.animation else None
     view = args.view or ("oblique" if animation else "both")
-    job = pipeline.RenderJob(
+    job = render_job.RenderJob(
         outdir=args.outdir,
         views=("TOP", "OBLIQUE") if view == "both" else (view.upper(),),
         animation=animation,
@@ -107,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
         video=args.video,
         device=args.device.upper(),
     )
-    manifest = pipeline.run(sc, obj, job)
+    manifest = render_job.run(sc, obj, job)
     _record_points(manifest, obj)
     if args.save_blend:
         bpy.ops.wm.save_as_mainfile(filepath=str((args.outdir / "scene.blend").resolve()), check_existing=False)

@@ -78,7 +78,7 @@ def main() -> int:
     pkg = script.PACKAGE
     cloudmod = importlib.import_module(f"{pkg}.addon.cloud")
     scene = importlib.import_module(f"{pkg}.addon.scene")
-    render = importlib.import_module(f"{pkg}.addon.render")
+    render_output = importlib.import_module(f"{pkg}.addon.render_output")
     nodes = importlib.import_module(f"{pkg}.addon.nodes")
 
     work = args.keep or Path(tempfile.mkdtemp(prefix="bench_addon_"))
@@ -102,17 +102,17 @@ def main() -> int:
           + (f", {tris:,} triangles" if tris else ""))  # fmt: skip
     print(f"import + first evaluation: {t_import + t_eval:.2f} s (target < 5 s for 1,000,000 points)")
 
-    render.configure(sc, engine="cycles", samples=args.samples, resolution=(width, height))
+    render_output.configure(sc, engine="cycles", samples=args.samples, resolution=(width, height))
     cam = scene.frame_view(sc, obj, "OBLIQUE")
     scene.build_hud(sc, cam, [scene.hud_state(obj, cloudmod.mode_of(obj), category=cloudmod.category_of(obj))])
     for label, category in (("first frame", 3), ("next frame, other category", 5)):
         cloudmod.set_category(obj, category)
         scene.build_hud(sc, cam, [scene.hud_state(obj, "KE", category=category)])
-        seconds = render.render_still(sc, work / f"cycles_cat{category}.png")
+        seconds = render_output.render_still(sc, work / f"cycles_cat{category}.png")
         print(f"Cycles {width}x{height}, {args.samples} samples, {label}: {seconds:.1f} s (target < 30 s)")
     if args.eevee:
-        render.configure(sc, engine="eevee", samples=args.samples, resolution=(width, height))
-        seconds = render.render_still(sc, work / "eevee.png")
+        render_output.configure(sc, engine="eevee", samples=args.samples, resolution=(width, height))
+        seconds = render_output.render_still(sc, work / "eevee.png")
         print(f"EEVEE {width}x{height}, {args.samples} samples: {seconds:.1f} s")
     print(f"radius input {nodes.get_input(obj, 'Point radius')} (0 = by local spacing); files in {work}")
     return 0

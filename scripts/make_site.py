@@ -38,9 +38,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(script_args(sys.argv if argv is None else argv))
     load_extension()
     errors = importlib.import_module(f"{PACKAGE}.core.errors")
-    pipeline = importlib.import_module(f"{PACKAGE}.addon.site.pipeline")
+    sitedir = importlib.import_module(f"{PACKAGE}.addon.site.sitedir")
     try:
-        record = pipeline.make_site(args.spec, args.output, overwrite=args.overwrite, limit=args.limit,
+        record = sitedir.make_site(args.spec, args.output, overwrite=args.overwrite, limit=args.limit,
                                     progress=not args.quiet)  # fmt: skip
     except errors.DebrisTwinError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)

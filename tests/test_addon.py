@@ -48,7 +48,7 @@ scales = _mod("addon.io.scales")
 scenemod = _mod("addon.scene")
 framing = _mod("addon.io.framing")
 animate = _mod("addon.animate")
-rendermod = _mod("addon.render")
+rendermod = _mod("addon.render_output")
 colmap_cameras = _mod("addon.colmap_cameras")
 render_cli = _mod("addon.render_cli")
 InputError = _mod("core.errors").InputError
@@ -538,7 +538,7 @@ def test_extension_builds_validates_and_installs(tmp_path, site):
     import zipfile
 
     names = zipfile.ZipFile(zip_path).namelist()
-    assert "addon/ui.py" in names and "core/io/plyio.py" in names and "wheels/plyfile-1.1.3-py3-none-any.whl" in names
+    assert {"addon/cloud_ui.py", "core/io/plyio.py", "wheels/plyfile-1.1.3-py3-none-any.whl"} <= set(names)
     assert not [n for n in names if n.startswith(("tests/", ".venv/", "scenes/"))]
     probe = f"""
 import bpy, json, sys

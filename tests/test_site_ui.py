@@ -14,7 +14,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def _ui():
-    return site_module("ui")
+    return site_module("site_ui")
 
 
 def test_operator_builds_a_scene_and_renders_one_view(tmp_path):

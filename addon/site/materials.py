@@ -3,7 +3,7 @@
 SIFT and stereo need texture that looks the same from every view, so everything is procedural in
 object coordinates (it moves with the object) with its finest octaves near the ground sample
 distance of a survey (3-6 cm): finer detail would only alias, since a pixel is sampled at its
-centre (see render.py). Per-object colour comes from the object's colour (Object Info), per-part
+centre (see render_view.py). Per-object colour comes from the object's colour (Object Info), per-part
 variation (one sheet of a stack, one pipe of a bundle) from the face attribute `part`, and the
 ground's gravel and grass from its point attributes `gravel` and `grass`.
 """

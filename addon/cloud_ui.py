@@ -13,7 +13,7 @@ from bpy.props import EnumProperty, FloatProperty, IntProperty, PointerProperty,
 from bpy_extras.io_utils import ImportHelper
 
 from ..core.errors import DebrisTwinError
-from . import animate, colmap_cameras, nodes, pipeline, scene
+from . import animate, colmap_cameras, nodes, render_job, scene
 from . import cloud as cloudmod
 from .io import cloudprep, scales
 
@@ -282,9 +282,9 @@ class DEBRIS_TWIN_OT_render(_CloudOperator, bpy.types.Operator):
         mode = cloudmod.mode_of(obj)
         highlight = int(nodes.get_input(obj, "Highlight class"))
         names = {c["id"]: c["name"] for c in scene.cloud_info(obj)["classes"]}
-        job = pipeline.RenderJob(
+        job = render_job.RenderJob(
             outdir=Path(bpy.path.abspath(self.directory)),
-            views=pipeline.VIEWS if self.what == "STILLS" else ("OBLIQUE",),
+            views=render_job.VIEWS if self.what == "STILLS" else ("OBLIQUE",),
             animation=None if self.what == "STILLS" else self.what,
             color=mode,
             category=cloudmod.category_of(obj),
@@ -295,7 +295,7 @@ class DEBRIS_TWIN_OT_render(_CloudOperator, bpy.types.Operator):
             fps=max(1, round(sc.render.fps / sc.render.fps_base)),
         )
         try:
-            manifest = pipeline.run(sc, obj, job, log=lambda line: None)
+            manifest = render_job.run(sc, obj, job, log=lambda line: None)
         except (DebrisTwinError, OSError) as exc:
             return _report_error(self, exc)
         self.report({"INFO"}, f"rendered {len(job.outputs)} files; see {manifest}")

@@ -27,7 +27,7 @@ class DEBRISTWIN_OT_make_site(bpy.types.Operator):
     limit: bpy.props.IntProperty(name="Limit", default=0, min=0, description="Render at most this many views (0: all)")
 
     def execute(self, context: bpy.types.Context) -> set[str]:
-        from .pipeline import make_site
+        from .sitedir import make_site
 
         if not self.spec_path or not self.site_dir:
             self.report({"ERROR"}, "Choose a spec file and an output folder")

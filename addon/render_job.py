@@ -16,9 +16,8 @@ import bpy
 
 from ..core.errors import InputError
 from ..core.io.atomic import atomic_write
-from . import animate, nodes, scene
+from . import animate, nodes, render_output, scene
 from . import cloud as cloudmod
-from . import render as rendermod
 from .io import cloudprep, scales
 
 VIEWS = ("TOP", "OBLIQUE")
@@ -97,7 +96,7 @@ def run(sc: bpy.types.Scene, cloud: bpy.types.Object, job: RenderJob,
     _check(job)
     started = time.perf_counter()
     highlight = class_id(cloud, job.highlight) if job.highlight else -1
-    rendermod.configure(sc, engine=job.engine, samples=job.samples, resolution=job.resolution, device=job.device)
+    render_output.configure(sc, engine=job.engine, samples=job.samples, resolution=job.resolution, device=job.device)
     if job.animation is None:
         plan = _still_plan(cloud, job)
         for mode in {m for m, _ in plan}:
@@ -142,7 +141,7 @@ def _still(sc: bpy.types.Scene, cloud: bpy.types.Object, job: RenderJob, view: s
     cam = scene.frame_view(sc, cloud, view)
     scene.build_hud(sc, cam, [scene.hud_state(cloud, mode, category=cloudmod.category_of(cloud), highlight=highlight)])
     path = job.outdir / f"{_name(cloud, view, mode, category, highlight)}.png"
-    seconds = rendermod.render_still(sc, path)
+    seconds = render_output.render_still(sc, path)
     log(f"{path} ({seconds:.1f} s)")
     job.outputs.append({"file": path.name, "view": view, "mode": mode, "category": category,
                         "class": highlight, "seconds": round(seconds, 2)})  # fmt: skip
@@ -178,14 +177,14 @@ def _render_steps(sc: bpy.types.Scene, job: RenderJob, name: str, steps: list[an
     for step in steps:
         sc.frame_set(step.frame)
         path = folder / f"{step.label}.png"
-        seconds = rendermod.render_still(sc, path)
+        seconds = render_output.render_still(sc, path)
         log(f"{path} ({seconds:.1f} s)")
         rendered.append((path, step.length))
         job.outputs.append({"file": str(path.relative_to(job.outdir)), "frame": step.frame,
                             "frames_held": step.length, "seconds": round(seconds, 2)})  # fmt: skip
     if job.video:
         video = job.outdir / f"{name}.mp4"
-        seconds = rendermod.encode_video(sc, rendered, video, job.fps)
+        seconds = render_output.encode_video(sc, rendered, video, job.fps)
         log(f"{video} ({seconds:.1f} s)")
         job.outputs.append({"file": video.name, "frames": sum(n for _, n in rendered), "fps": job.fps,
                             "seconds": round(seconds, 2)})  # fmt: skip

@@ -27,7 +27,7 @@ from ...core.io.tables import load_classes
 from ...core.synth.site_spec import SiteSpec, load_spec
 from ..io.site import flight, truth
 from ..io.site.layout import Site, build_site
-from . import build, effects, render
+from . import build, effects, render_view
 
 STREAM_GPS = 6
 WORK = ".work"
@@ -176,7 +176,7 @@ def render_views(
         start = time.perf_counter()
         build.pose_camera(camera, shot.R, shot.t)
         fx = spec.camera_effects
-        jpg, depth, ids = render.render_view(scene, work, Path(shot.name).stem, spec.render.jpeg_quality, fx.post)
+        jpg, depth, ids = render_view.render_view(scene, work, Path(shot.name).stem, spec.render.jpeg_quality, fx.post)
         if fx.post:
             # Along the flight: towards the next photo of the line, or from the one before at its end.
             j = i + 1 if i + 1 < len(site.shots) and site.shots[i + 1].line == shot.line else i - 1
@@ -279,7 +279,7 @@ def make_site(
         if bpy.context.window is not None:
             bpy.context.window.scene = scene
     camera = build.build_scene(site, scene)
-    render.configure(scene, spec.render, spec.seed)
+    render_view.configure(scene, spec.render, spec.seed)
     if spec.output.blend:
         _save_blend(sitedir / "scene.blend", scene)
     t_build = time.perf_counter() - t0 - t_layout
