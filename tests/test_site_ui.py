@@ -23,7 +23,7 @@ def test_operator_builds_a_scene_and_renders_one_view(tmp_path):
     ui.register()
     try:
         assert hasattr(bpy.types.Scene, "debris_twin_site")
-        assert "DEBRISTWIN_PT_site" in dir(bpy.types)
+        assert "DEBRIS_TWIN_PT_site" in dir(bpy.types)
         before = set(bpy.data.scenes.keys())
         result = bpy.ops.debris_twin.make_site(spec_path=str(ROOT / "scenes" / "tiny.toml"),
                                               site_dir=str(tmp_path / "site"), limit=1)  # fmt: skip

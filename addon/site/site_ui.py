@@ -14,7 +14,7 @@ import bpy
 from ...core.errors import DebrisTwinError
 
 
-class DEBRISTWIN_OT_make_site(bpy.types.Operator):
+class DEBRIS_TWIN_OT_make_site(bpy.types.Operator):
     """Build a synthetic jobsite from a scene spec (TOML) and render its drone photos with their truth"""
 
     bl_idname = "debris_twin.make_site"
@@ -59,16 +59,16 @@ class DEBRISTWIN_OT_make_site(bpy.types.Operator):
         return self.execute(context)
 
 
-class DebrisTwinSiteSettings(bpy.types.PropertyGroup):
+class DEBRIS_TWIN_PG_site(bpy.types.PropertyGroup):
     spec_path: bpy.props.StringProperty(name="Spec", subtype="FILE_PATH", description="Scene spec (TOML)")
     site_dir: bpy.props.StringProperty(name="Output", subtype="DIR_PATH", description="SITEDIR to write")
     overwrite: bpy.props.BoolProperty(name="Overwrite", description="Replace a site made from another spec")
     limit: bpy.props.IntProperty(name="Limit", default=0, min=0, description="Render at most this many views (0: all)")
 
 
-class DEBRISTWIN_PT_site(bpy.types.Panel):
+class DEBRIS_TWIN_PT_site(bpy.types.Panel):
     bl_label = "Synthetic Site"
-    bl_idname = "DEBRISTWIN_PT_site"
+    bl_idname = "DEBRIS_TWIN_PT_site"
     bl_space_type = "VIEW_3D"
     bl_region_type = "UI"
     bl_category = "Debris Twin"
@@ -81,19 +81,19 @@ class DEBRISTWIN_PT_site(bpy.types.Panel):
         row = layout.row()
         row.prop(settings, "limit")
         row.prop(settings, "overwrite")
-        layout.operator(DEBRISTWIN_OT_make_site.bl_idname, icon="RENDER_STILL")
+        layout.operator(DEBRIS_TWIN_OT_make_site.bl_idname, icon="RENDER_STILL")
 
 
-classes = (DebrisTwinSiteSettings, DEBRISTWIN_OT_make_site, DEBRISTWIN_PT_site)
+CLASSES = (DEBRIS_TWIN_PG_site, DEBRIS_TWIN_OT_make_site, DEBRIS_TWIN_PT_site)
 
 
 def register() -> None:
-    for cls in classes:
+    for cls in CLASSES:
         bpy.utils.register_class(cls)
-    bpy.types.Scene.debris_twin_site = bpy.props.PointerProperty(type=DebrisTwinSiteSettings)
+    bpy.types.Scene.debris_twin_site = bpy.props.PointerProperty(type=DEBRIS_TWIN_PG_site)
 
 
 def unregister() -> None:
     del bpy.types.Scene.debris_twin_site
-    for cls in reversed(classes):
+    for cls in reversed(CLASSES):
         bpy.utils.unregister_class(cls)
