@@ -24,6 +24,7 @@ from pathlib import Path
 
 from ..core.errors import DebrisTwinError
 from ..core.io.atomic import atomic_write
+from ..core.pipeline.workdir import WorkDir
 
 PROG = "render_heatmaps"
 
@@ -38,8 +39,8 @@ def _resolution(text: str) -> tuple[int, int]:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
-    p.add_argument("ply", type=Path, help="risk.ply (or measured/labelled PLY with --color)")
-    p.add_argument("-o", "--outdir", type=Path, required=True, help="folder for PNG, MP4 and renders.json")
+    p.add_argument("ply", type=Path, help=f"{WorkDir.RISK} (or measured/labelled PLY with --color)")
+    p.add_argument("-o", "--outdir", type=Path, required=True, help=f"folder for PNG, MP4 and {WorkDir.RENDERS_RECORD}")
     p.add_argument("--category", type=int, help="hurricane category 1..5 for kinetic-energy colours")
     p.add_argument("--class", dest="highlight", metavar="NAME", help="show this class in colour, grey the rest")
     p.add_argument("--animation", choices=("categories", "classes", "orbit"))

@@ -16,6 +16,7 @@ import bpy
 
 from ..core.errors import InputError
 from ..core.io.atomic import atomic_write
+from ..core.pipeline.workdir import WorkDir
 from . import animate, nodes, render_output, scene
 from . import cloud as cloudmod
 from .io import cloudprep, scales
@@ -116,7 +117,7 @@ def run(sc: bpy.types.Scene, cloud: bpy.types.Object, job: RenderJob,
         "outputs": job.outputs,
         "options": {k: v for k, v in asdict(job).items() if k not in ("outputs", "outdir")},
     }
-    path = job.outdir / "renders.json"
+    path = job.outdir / WorkDir.RENDERS_RECORD
     with atomic_write(path, "w") as handle:
         json.dump(manifest, handle, indent=2)
     return path

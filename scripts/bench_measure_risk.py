@@ -22,6 +22,7 @@ import numpy as np
 
 from debris_twin.io.debris_table import read_table
 from debris_twin.io.plyio import read_ply, write_ply
+from debris_twin.pipeline.workdir import WorkDir
 from debris_twin.synth.synthetic import GroundPlane, SiteObject, SyntheticSite, sample_site
 
 FT = 0.3048
@@ -74,18 +75,19 @@ def main() -> None:
     spacing = math.sqrt(2 * (xmax - xmin) * (ymax - ymin) / args.points)  # nadir + 4 oblique at 2x spacing
     cloud = sample_site(site, spacing=spacing, noise=0.01, seed=1)
     work = args.keep or Path(tempfile.mkdtemp(prefix="bench_measure_"))
-    write_ply(work / "labelled.ply", cloud)
+    labelled, out = work / WorkDir.LABELLED, WorkDir(work / "out")
+    write_ply(labelled, cloud)
     print(f"site {xmax - xmin:.0f} x {ymax - ymin:.0f} m, {len(cloud):,} points at {spacing * 100:.1f} cm, "
           f"{len(site.objects)} objects")  # fmt: skip
     cli = [sys.executable, "-m", "debris_twin.cli.main"]
-    t_measure, mem_measure = run_timed([*cli, "measure", str(work / "labelled.ply"), "-o", str(work / "out")])
-    t_risk, mem_risk = run_timed([*cli, "risk", str(work / "out")])
+    t_measure, mem_measure = run_timed([*cli, "measure", str(labelled), "-o", str(out.root)])
+    t_risk, mem_risk = run_timed([*cli, "risk", str(out.root)])
     print(f"measure: {t_measure:.2f} s, peak {mem_measure:.0f} MiB")
     print(f"risk (5 categories, 5 heatmaps): {t_risk:.2f} s, peak {mem_risk:.0f} MiB")
     print(f"total: {t_measure + t_risk:.2f} s (target < 10 s)")
 
-    rows = read_table(work / "out" / "debris.csv")
-    measured = read_ply(work / "out" / "measured.ply")
+    rows = read_table(out.debris_table)
+    measured = read_ply(out.measured)
     truth_of_point = cloud.points["true_instance"]
     errors: dict[str, list[float]] = {}
     for row in rows:

@@ -26,6 +26,8 @@ from types import ModuleType
 
 import numpy as np
 
+from debris_twin.pipeline.workdir import WorkDir
+
 ROOT = Path(__file__).resolve().parent.parent
 N_POINTS = 831_682
 WIDTH, HEIGHT = 1600, 1200
@@ -111,7 +113,7 @@ def prepare(workdir: Path, rebuild: bool) -> None:
     grey = rng.integers(60, 200, len(xyz)).astype(np.uint8)
     points = make_points(xyz, red=grey, green=grey, blue=grey, truth_class=cls)
     write_ply(workdir / "cloud.ply", PointCloud(points))
-    write_model(views, workdir / "sparse")
+    write_model(views, WorkDir(workdir).sparse)
     labels = workdir / "labels"
     labels.mkdir(parents=True, exist_ok=True)
     for view in tqdm(views, desc="render labels", unit="view"):
@@ -131,7 +133,7 @@ def main() -> int:
     out = args.workdir / f"labelled_{args.occlusion}.ply"
     command = [
         sys.executable, "-m", "debris_twin.cli.main", "project", str(args.workdir / "cloud.ply"),
-        "--model", str(args.workdir / "sparse"), "--labels", str(args.workdir / "labels"),
+        "--model", str(WorkDir(args.workdir).sparse), "--labels", str(args.workdir / "labels"),
         "-o", str(out), "--occlusion", args.occlusion,
     ]  # fmt: skip
     t0 = time.perf_counter()

@@ -25,6 +25,7 @@ import numpy as np
 
 from debris_twin.cli.main import main as cli
 from debris_twin.errors import InputError
+from debris_twin.pipeline.workdir import WorkDir
 from debris_twin.synth.site_spec import site_render_complete
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -66,9 +67,10 @@ def main() -> int:
     if cli(run) != 0 or cli(["evaluate", str(work), str(site)]) != 0:
         return 1
     wall = time.perf_counter() - began
-    state = json.loads((work / "run.json").read_text())
-    result = json.loads((work / "evaluation.json").read_text())
-    reconstruction = json.loads((work / "reconstruction.json").read_text())
+    folder = WorkDir(work)
+    state = json.loads(folder.run_record.read_text())
+    result = json.loads(folder.evaluation.read_text())
+    reconstruction = json.loads(folder.reconstruction.read_text())
     timings = state["timings"]
     dense = {k: reconstruction["stages"][k]["seconds"] for k in ("stereo", "fusion") if k in reconstruction["stages"]}
     large = [o for o in result["objects"] if o["true_volume_m3"] >= 0.5]

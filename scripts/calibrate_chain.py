@@ -61,6 +61,7 @@ from debris_twin.errors import DebrisTwinError
 from debris_twin.geo.georef import ground_sample
 from debris_twin.io.atomic import atomic_write
 from debris_twin.io.tables import load_classes
+from debris_twin.pipeline.workdir import WorkDir
 from debris_twin.stages.segment import load_segmenter
 from debris_twin.synth.site_spec import rendered_site_identity
 
@@ -102,24 +103,25 @@ def write_masks(probs_dir: Path, shift: np.ndarray, out_dir: Path) -> None:
 
 def trial(site: Path, run: Path, probs: Path, shift: np.ndarray, work: Path) -> dict:
     """Project, measure and evaluate one shift on one site; resumes from work/evaluation.json."""
-    done = work / "evaluation.json"
+    folder, source = WorkDir(work), WorkDir(run)
+    done = folder.evaluation
     if done.is_file():
         return json.loads(done.read_text())
     work.mkdir(parents=True, exist_ok=True)
-    for name in ("run.json", "reconstruction.json"):
+    for name in (WorkDir.RUN_RECORD, WorkDir.RECONSTRUCTION):
         if (run / name).is_file():
             shutil.copy(run / name, work / name)
-    if not (work / "sparse").exists():
-        (work / "sparse").symlink_to((run / "sparse").resolve())
-    write_masks(probs, shift, work / "masks")
-    _quiet_cli(["project", str(run / "dense" / "fused.ply"), "--model", str(run / "sparse"),
-                "--labels", str(work / "masks"), "-o", str(work / "labelled.ply")])  # fmt: skip
-    _quiet_cli(["measure", str(work / "labelled.ply"), "-o", str(work)])
+    if not folder.sparse.exists():
+        folder.sparse.symlink_to(source.sparse.resolve())
+    write_masks(probs, shift, folder.masks)
+    _quiet_cli(["project", str(source.fused), "--model", str(source.sparse),
+                "--labels", str(folder.masks), "-o", str(folder.labelled)])  # fmt: skip
+    _quiet_cli(["measure", str(folder.labelled), "-o", str(work)])
     _quiet_cli(["risk", str(work)])
     _quiet_cli(["evaluate", str(work), str(site)])  # writes evaluation.json last
-    shutil.rmtree(work / "masks")
-    for bulky in ("labelled.ply", "measured.ply", "risk.ply"):
-        (work / bulky).unlink(missing_ok=True)
+    shutil.rmtree(folder.masks)
+    for bulky in (folder.labelled, folder.measured, folder.risk):
+        bulky.unlink(missing_ok=True)
     return json.loads(done.read_text())
 
 
@@ -152,7 +154,7 @@ def network_pixel_m(sites: list[tuple[Path, Path]], long_side: int) -> float | N
     """Mean over the sites of ground sample distance x image size / network long side (m)."""
     values = []
     for _, run in sites:
-        path = run / "reconstruction.json"
+        path = WorkDir(run).reconstruction
         sample = ground_sample(json.loads(path.read_text()).get("georef") or {}) if path.is_file() else None
         if sample:
             values.append(sample[0] * sample[1] / long_side)
@@ -240,7 +242,7 @@ def main() -> int:
     if unknown:
         raise SystemExit(f"--classes: not debris classes of {args.model}: {', '.join(unknown)}")
     for site, run in args.site:
-        for need in (site / "images", site / "truth" / "objects.json", run / "dense" / "fused.ply", run / "sparse"):
+        for need in (site / "images", site / "truth" / "objects.json", WorkDir(run).fused, WorkDir(run).sparse):
             if not need.exists():
                 raise SystemExit(f"{need}: missing (SITEDIR must be a synthetic site, RUNDIR a debris-twin run of it)")
     if args.negatives is not None and not any(args.negatives.glob("*")):

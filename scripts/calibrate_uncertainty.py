@@ -35,10 +35,11 @@ import numpy as np
 from debris_twin.cli.main import main as cli
 from debris_twin.io.atomic import atomic_write
 from debris_twin.io.plyio import read_ply
+from debris_twin.pipeline.workdir import WorkDir
 from debris_twin.stages.measure import debris_spacing
 from debris_twin.synth.evaluate import evaluate
 
-LINKED = ("labelled.ply", "sparse", "reconstruction.json")
+LINKED = (WorkDir.LABELLED, WorkDir.SPARSE, WorkDir.RECONSTRUCTION)
 
 
 def labelled_spacing(labelled: Path) -> float:
@@ -56,7 +57,7 @@ def measured_errors(site: Path, run: Path, sigma_m: float, work: Path) -> list[d
             link.symlink_to((run / name).resolve())
     buffer = io.StringIO()
     with contextlib.redirect_stdout(buffer), contextlib.redirect_stderr(buffer):
-        code = cli(["measure", str(work / "labelled.ply"), "-o", str(work), "--outline-sigma", f"{sigma_m:.6f}"])
+        code = cli(["measure", str(WorkDir(work).labelled), "-o", str(work), "--outline-sigma", f"{sigma_m:.6f}"])
     if code != 0:
         raise SystemExit(f"{run}: measure failed ({code}): {buffer.getvalue().strip()[-500:]}")
     return evaluate(work, site)["objects"]
@@ -64,7 +65,7 @@ def measured_errors(site: Path, run: Path, sigma_m: float, work: Path) -> list[d
 
 def site_terms(site: Path, run: Path, work: Path, min_volume: float) -> dict:
     """Per object of --min-volume or more: error, sigma_0 and sigma_1 (m^3), and the spacing used."""
-    spacing = labelled_spacing(run / "labelled.ply")
+    spacing = labelled_spacing(WorkDir(run).labelled)
     at_0 = measured_errors(site, run, 0.0, work / "sigma_0")
     at_1 = {o["truth"]: o for o in measured_errors(site, run, spacing, work / "sigma_1")}
     objects = []
@@ -124,8 +125,9 @@ def main() -> int:
     parser.add_argument("-o", "--out", type=Path, default=None, help="write the fit and figures as JSON")
     args = parser.parse_args()
     for site, run in [*args.site, *args.check]:
-        if not (run / "labelled.ply").is_file():
-            raise SystemExit(f"{run / 'labelled.ply'}: no such file (RUNDIR must hold a labelled cloud)")
+        labelled = WorkDir(run).labelled
+        if not labelled.is_file():
+            raise SystemExit(f"{labelled}: no such file (RUNDIR must hold a labelled cloud)")
         if not (site / "truth" / "objects.json").is_file():
             raise SystemExit(f"{site / 'truth' / 'objects.json'}: no such file (not a synthetic site)")
 
