@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import ast
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -146,3 +148,18 @@ def test_geo_txt_round_trip(tmp_path):
     assert lines[1].split()[0] == "0000.jpg" and float(lines[1].split()[1]) == pytest.approx(-95.37)
     back = exif.read_geo_txt(tmp_path / "geo.txt")
     np.testing.assert_allclose(back["0001.jpg"], lla[1], atol=1e-8)
+
+
+def test_the_addons_io_imports_no_blender_module():
+    """addon/io/ is the add-on's Blender-free half (numbers and file formats); the glue is beside it."""
+    blender = {"bpy", "bpy_extras", "mathutils", "bmesh", "gpu", "gpu_extras"}
+    modules = sorted((Path(__file__).resolve().parents[1] / "addon" / "io").rglob("*.py"))
+    assert len(modules) >= 10
+    found = []
+    for path in modules:
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else []
+            if isinstance(node, ast.ImportFrom) and node.level == 0:
+                names = [node.module or ""]
+            found += [f"{path.name}:{node.lineno}: {n}" for n in names if n.split(".")[0] in blender]
+    assert not found, found
