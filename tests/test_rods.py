@@ -14,12 +14,11 @@ import math
 import numpy as np
 import pytest
 
-from debris_twin.cli.measure import table_rows
 from debris_twin.io.debris_table import MEASURE_COLUMNS
 from debris_twin.io.plyio import PointCloud, make_points
 from debris_twin.io.tables import load_classes
 from debris_twin.stages import rods
-from debris_twin.stages.measure import measure_cloud
+from debris_twin.stages.measure import measure_cloud, table_rows
 from debris_twin.synth.synthetic import (
     GroundPlane,
     SiteObject,

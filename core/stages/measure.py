@@ -41,44 +41,51 @@ Steps, all on a grid of cell size GS in the ground-registered frame:
    to the global plane (flagged) when even that fails.
 5. Footprint cells without top points (occlusion gaps) take the top of the nearest measured cell.
 
-Uncertainty per object (one standard deviation, independent terms added in quadrature):
-  edge:  sqrt(((GS / 3) / sqrt(12))^2 + s_outline^2) * P * h_mean  (P the outline's length). The first
-         part is the rasterisation (a third of a cell); s_outline is where the cloud and its labels put
-         the outline, which moves the whole outline at once: stereo smears depth edges outward and the
-         network's edges sit a pixel or two in or out. It is `outline_sigma_spacings` times the debris
-         points' spacing (about the photos' ground sample), fitted on held-out survey sites by
-         `scripts/calibrate_uncertainty.py` (the smallest k that puts 95 % of their objects within two
-         sigmas), or `outline_sigma_m` when given. Without it, 17-25 % of the case study's objects of
-         0.1 m3 or more were within two stated sigmas (three reconstructions); with it, 96 %.
-  base:  A * s_base; local: ring-fit RMS / sqrt(n ring cells); global: RMS of the ring's ground
-         around the plane (how far the single plane is from this object's own ground)
-  top:   GS^2 * sqrt(sum over cells of s_cell^2 / n_cell)  (per-cell top estimate noise)
-  fill:  0.5 * GS^2 * sum of heights of filled cells  (an interpolated cell may be off by half)
-  scale: 3 * s_scale * V  (s_scale the georeferencing fit's one-sigma scale, `scale_sigma` in the cloud's
-         metadata, or `scale_sigma` when given). It moves every object's volume by the same fraction, so it
-         does not change their order, but an object's true volume is as far off the stated one with it.
+Here: the objects, their records and measure's outputs; the steps' parts are by role in
+measure_ground.py (the grid, the ground and the surfaces over it: steps 1, 2 and 4, and what the cloud
+does not reach), measure_footprint.py (step 3) and measure_uncertainty.py (the stated errors).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+import os
+import sys
 from dataclasses import asdict, dataclass, field
+from typing import TextIO
 
 import numpy as np
 
 from ..errors import InputError
-from ..geo.ground import Plane, fit_height_plane_robust, fit_plane_ransac
-from ..io.plyio import PointCloud, check_coordinate_precision
-from ..io.tables import ClassTable
-from ..stages.plausibility import Measured, assess, per_object_evidence
-from ..stages.rods import measure_rod
+from ..geo.ground import Plane
+from ..io.debris_table import MEASURE_COLUMNS, MEASURE_DIGEST, UNCLASSIFIED, table_digest, write_table
+from ..io.plyio import PointCloud, check_coordinate_precision, write_ply
+from ..io.tables import ClassTable, DebrisClass
+from ..pipeline.workdir import WorkDir
+from .measure_footprint import _perimeter_cells, _plan_cover, _plan_extent, _PlanCover
+from .measure_ground import (
+    UNSURVEYED_GAP_M,
+    UNSURVEYED_RING_M,
+    _check_grid_fits,
+    _Grid,
+    _group_stats,
+    _hidden_ground,
+    _local_base,
+    _object_near,
+    _ring_pad,
+    _Site,
+    _strays_to_neighbours,
+    _unsurveyed_share,
+    may_extend_beyond_cloud,
+    register_ground,
+    surface_noise,
+)
+from .measure_uncertainty import OUTLINE_SIGMA_SPACINGS, cloud_scale_sigma, debris_spacing, outline_sigma, volume_error
+from .plausibility import Measured, assess, per_object_evidence
+from .rods import measure_rod
 
-SUBSAMPLES = 3  # per cell side, for the share of an outline cell inside an object
 TOP_HEIGHT_PERCENTILE = 90  # of an object's cell heights: its height for the plausibility check
-# One sigma of the outline's position in debris-point spacings: scripts/calibrate_uncertainty.py on the
-# four chain-calibration sites (seeds 7001-7004, the shipped network at 1280 px); figures in the README.
-OUTLINE_SIGMA_SPACINGS = 1.46
+MIN_GRID_SPACINGS = 1.25  # the finest grid that still measures, in debris-point spacings (see measure_cloud)
 
 
 @dataclass(frozen=True)
@@ -216,425 +223,6 @@ def coarsest_grid(classes: ClassTable) -> float | None:
     return min(sections) if sections else None
 
 
-def surface_noise(cell: np.ndarray, z: np.ndarray, min_points: int = 4) -> float:
-    """Median over cells (with `min_points` or more) of the spread of z within the cell; 0 if none."""
-    order = np.argsort(cell, kind="stable")
-    cs, zs = cell[order], z[order]
-    starts = np.flatnonzero(np.r_[True, cs[1:] != cs[:-1]])
-    counts = np.diff(np.r_[starts, len(cs)])
-    sums = np.add.reduceat(zs, starts)
-    centred = zs - np.repeat(sums / counts, counts)
-    var = np.add.reduceat(centred * centred, starts) / np.maximum(counts - 1, 1)
-    enough = counts >= min_points
-    return float(np.sqrt(np.median(var[enough]))) if enough.any() else 0.0
-
-
-def _group_stats(
-    cell: np.ndarray, z: np.ndarray, band: float, from_top: bool
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Per occupied cell: (cell ids, band median, band std, band count).
-
-    The band is the points within `band` of the cell's highest (from_top) or lowest point.
-    """
-    key = z if from_top else -z
-    order = np.lexsort((key, cell))
-    cs, ks = cell[order], key[order]
-    starts = np.flatnonzero(np.r_[True, cs[1:] != cs[:-1]])
-    ends = np.r_[starts[1:], len(cs)]
-    group = np.repeat(np.arange(len(starts)), ends - starts)
-    extreme = ks[ends - 1]
-    in_band = ks >= extreme[group] - band
-    count = np.bincount(group, weights=in_band, minlength=len(starts)).astype(np.int64)
-    first = ends - count  # the band is the tail of each sorted group
-    median = 0.5 * (ks[first + (count - 1) // 2] + ks[first + count // 2])
-    # The band hangs from the extreme point, which noise pushes out: its median is biased by
-    # about a noise sigma. Re-centring the window on the median removes that bias.
-    for _ in range(2):
-        in_band = np.abs(ks - median[group]) <= band
-        below = np.bincount(group, weights=ks < median[group] - band, minlength=len(starts)).astype(np.int64)
-        count = np.bincount(group, weights=in_band, minlength=len(starts)).astype(np.int64)
-        first = starts + below
-        median = 0.5 * (ks[first + (count - 1) // 2] + ks[first + count // 2])
-    kb = np.where(in_band, ks, 0.0)
-    mean = np.bincount(group, weights=kb, minlength=len(starts)) / count
-    var = np.bincount(group, weights=kb * kb, minlength=len(starts)) / count - mean**2
-    std = np.sqrt(np.maximum(var, 0.0))
-    if not from_top:
-        median = -median
-    return cs[starts], median, std, count
-
-
-# An object whose surroundings the cloud does not reach may reach past the cloud itself: a portable
-# toilet at the demo's corner, seen by few photos and those at their edges, is half outside it and
-# measured 59 % small even with its true labels. Cells with no point within the gap are unsurveyed;
-# 16 % of the ring around that toilet is, under 1 % around every other object of the demo, of the
-# case study and of calibration site a.
-UNSURVEYED_GAP_M = 0.25
-UNSURVEYED_RING_M = 1.0
-MAX_UNSURVEYED_SHARE = 0.10
-MIN_GRID_SPACINGS = 1.25  # the finest grid that still measures, in debris-point spacings (see measure_cloud)
-# The whole-site rasters take about 100 bytes a cell: 150 M cells is some 15 GB.
-MAX_GRID_CELLS = 150_000_000
-
-
-def _check_grid_fits(q: np.ndarray, grid_size: float, where: str) -> None:
-    """One line instead of running the machine out of memory (a 1 mm grid over a 20 m site is 250 M cells)."""
-    extent = q[:, :2].max(axis=0) - q[:, :2].min(axis=0)
-    cells = float(np.prod(np.floor(extent / grid_size) + 1))
-    if cells > MAX_GRID_CELLS:
-        finest = float(np.sqrt(np.prod(extent) / MAX_GRID_CELLS))
-        raise InputError(f"{where}: a {grid_size:g} m grid over this {extent[0]:.0f} x {extent[1]:.0f} m cloud is "
-                         f"{cells / 1e6:.0f} M cells, more than measure holds ({MAX_GRID_CELLS // 1_000_000} M); use "
-                         f"--grid-size {math.ceil(finest * 1000) / 1000:g} or more, or split the site")  # fmt: skip
-
-
-class _Grid:
-    def __init__(self, q: np.ndarray, size: float) -> None:
-        self.size = size
-        self.x0 = math.floor(q[:, 0].min() / size) * size
-        self.y0 = math.floor(q[:, 1].min() / size) * size
-        self.ix = np.floor((q[:, 0] - self.x0) / size).astype(np.int64)
-        self.iy = np.floor((q[:, 1] - self.y0) / size).astype(np.int64)
-        self.nx = int(self.ix.max()) + 1
-        self.ny = int(self.iy.max()) + 1
-        self.cell = self.iy * self.nx + self.ix
-
-    @property
-    def shape(self) -> tuple[int, int]:
-        return self.ny, self.nx
-
-    def raster(self, cells: np.ndarray, values: np.ndarray, fill: float = np.nan) -> np.ndarray:
-        out = np.full(self.ny * self.nx, fill, dtype=np.float64)
-        out[cells] = values
-        return out.reshape(self.shape)
-
-    def centres(self, rows: np.ndarray, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return self.x0 + (cols + 0.5) * self.size, self.y0 + (rows + 0.5) * self.size
-
-
-def register_ground(xyz: np.ndarray, cls: np.ndarray, params: MeasureParams, where: str) -> Plane:
-    ground = xyz[cls == 0]
-    coarse = params.coarse_cell_m
-    cx = np.floor(ground[:, 0] / coarse).astype(np.int64)
-    cy = np.floor(ground[:, 1] / coarse).astype(np.int64)
-    key = (cy - cy.min()) * (cx.max() - cx.min() + 1) + (cx - cx.min())
-    order = np.lexsort((ground[:, 2], key))
-    first = order[np.r_[True, key[order][1:] != key[order][:-1]]]
-    lowest = ground[first]
-    if len(lowest) < 3:
-        raise InputError(f"{where}: too little ground: background points cover fewer than 3 cells of {coarse} m")
-    plane = fit_plane_ransac(lowest, params.ground_tolerance_m, refine_points=ground)
-    if plane.n_inliers < 3:
-        raise InputError(f"{where}: no ground plane found among the background points")
-    return plane
-
-
-def steep_points(points: np.ndarray, neighbours: int = 10, max_tilt_deg: float = 70.0) -> np.ndarray:
-    """True where the local surface (PCA of the nearest points) is tilted more than max_tilt from level."""
-    from scipy.spatial import cKDTree
-
-    if len(points) <= neighbours:
-        return np.zeros(len(points), dtype=bool)
-    _, index = cKDTree(points).query(points, k=neighbours, workers=-1)
-    nbrs = points[index] - points[index].mean(axis=1, keepdims=True)
-    cov = np.einsum("nki,nkj->nij", nbrs, nbrs)
-    _, vectors = np.linalg.eigh(cov)
-    normal_z = np.abs(vectors[:, 2, 0])  # eigenvector of the smallest eigenvalue
-    return normal_z < np.cos(np.radians(max_tilt_deg))
-
-
-class _PlanClassifier:
-    """Which class a location in plan belongs to: debris or ground, whichever is nearer.
-
-    For walled objects distances are measured in units of each side's local point spacing. The
-    top of an object is seen from every pass while the ground beside it is shadowed in some, so
-    the object is the denser side; a plain nearest-point rule would move every outline outward
-    towards the sparser ground by a fraction of the spacing, several per cent of a girder's width.
-    """
-
-    def __init__(
-        self,
-        debris_xyz: np.ndarray,
-        debris_class: np.ndarray,
-        debris_walled: np.ndarray,
-        ground_xyz: np.ndarray,
-        max_gap: float,
-    ) -> None:
-        from scipy.spatial import cKDTree
-
-        self.max_gap = max_gap
-        self.debris_class = debris_class
-        self.debris_walled = debris_walled
-        self.debris = cKDTree(debris_xyz[:, :2]) if len(debris_xyz) else None
-        self.ground = cKDTree(ground_xyz[:, :2]) if len(ground_xyz) else None
-        # Spacing in plan: the rim of a wall crowds points onto the outline, and their small
-        # plan spacing is what keeps them from claiming the ground beyond it.
-        self.debris_spacing = self._spacing(debris_xyz[:, :2])
-        self.ground_spacing = self._spacing(ground_xyz[:, :2])
-
-    @staticmethod
-    def _spacing(xyz: np.ndarray, k: int = 4) -> np.ndarray:
-        from scipy.spatial import cKDTree
-
-        k = min(k + 1, len(xyz))
-        if k < 2:
-            return np.ones(len(xyz))
-        distance, _ = cKDTree(xyz).query(xyz, k=k, workers=-1)
-        return np.maximum(distance[:, 1:].mean(axis=1), 1e-6)
-
-    def __call__(self, xy: np.ndarray) -> np.ndarray:
-        out = np.full(len(xy), -1, dtype=np.int64)
-        if self.debris is None:
-            return out
-        d_debris, i_debris = self.debris.query(xy, k=1, workers=-1)
-        near = d_debris <= self.max_gap
-        if self.ground is None:
-            return np.where(near, self.debris_class[i_debris], -1)
-        d_ground, i_ground = self.ground.query(xy, k=1, workers=-1)
-        # A pipe's flanks crowd its points in plan as well, but they are its real outline: no
-        # correction there.
-        debris_wins = np.where(
-            self.debris_walled[i_debris],
-            d_debris / self.debris_spacing[i_debris] < d_ground / self.ground_spacing[i_ground],
-            d_debris < d_ground,
-        )
-        out = np.where(d_ground <= self.max_gap, 0, -1)
-        return np.where(near & debris_wins, self.debris_class[i_debris], out)
-
-
-def _perimeter_cells(mask: np.ndarray) -> int:
-    padded = np.pad(mask, 1).astype(np.int8)
-    return int(np.abs(np.diff(padded, axis=0)).sum() + np.abs(np.diff(padded, axis=1)).sum())
-
-
-def _plan_extent(q_xy: np.ndarray) -> tuple[float, float]:
-    """Length and width of a point set along its principal axes in plan."""
-    if len(q_xy) < 2:
-        return 0.0, 0.0
-    centred = q_xy - q_xy.mean(axis=0)
-    _, _, vt = np.linalg.svd(centred, full_matrices=False)
-    along = centred @ vt.T
-    extent = np.percentile(along, 99.5, axis=0) - np.percentile(along, 0.5, axis=0)
-    return float(extent[0]), float(extent[1])
-
-
-@dataclass
-class _PlanCover:
-    """Which class each location in plan belongs to, at cell centres and at outline sub-samples."""
-
-    centre_class: np.ndarray  # (ny, nx) class id at each cell centre, 0 ground, -1 nothing near
-    plan_points: np.ndarray  # indices of the debris points that speak for the plan (walls left out)
-    sampled: tuple[np.ndarray, np.ndarray]  # rows, cols of the sub-sampled cells
-    sample_class: np.ndarray  # (n sampled, SUBSAMPLES^2) class ids
-
-    def coverage(self, class_id: int) -> np.ndarray:
-        """Share of each cell's area on objects of this class."""
-        cover = (self.centre_class == class_id).astype(np.float64)
-        cover[self.sampled] = (self.sample_class == class_id).mean(axis=1)
-        return cover
-
-
-def _plan_cover(
-    q: np.ndarray,
-    cls: np.ndarray,
-    grid: _Grid,
-    classes: ClassTable,
-    params: MeasureParams,
-    candidates: np.ndarray,
-    hidden: np.ndarray,
-) -> _PlanCover:
-    from scipy import ndimage
-
-    gs = grid.size
-    centre_class = np.full(grid.shape, -1, dtype=np.int64)
-    rows, cols = np.nonzero(candidates)
-    # Side walls seen by oblique views stand on the outline in plan; left in, they would claim the
-    # cells just outside every object. Round sections (a pipe lying, envelope fill < 1) have no
-    # walls: their steep flanks are inside the outline, and dropping them would narrow every pipe.
-    walled = np.isin(cls, [c.id for c in classes.debris if c.envelope_fill >= 1.0])
-    plan_points = np.flatnonzero(cls != 0)
-    plan_points = plan_points[~(steep_points(q[plan_points]) & walled[plan_points])]
-    region = ndimage.binary_dilation(candidates, structure=np.ones((3, 3), bool), iterations=2).ravel()
-    ground_points = np.flatnonzero((cls == 0) & ~hidden & region[grid.cell])
-    max_gap = params.max_gap_m if params.max_gap_m is not None else gs
-    classify = _PlanClassifier(q[plan_points], cls[plan_points], walled[plan_points], q[ground_points], max_gap)
-    cx, cy = grid.centres(rows, cols)
-    centre_class[rows, cols] = classify(np.column_stack([cx, cy]))
-    # Outline cells count by the share of their area inside the object (3 x 3 samples), which takes
-    # the outline from a cell's resolution to a third of it. Sampled too: cells that hold an
-    # object's points but whose centre is off it, the usual case along a pipe two cells wide.
-    plan_occupied = np.zeros(grid.shape, dtype=bool)
-    plan_occupied.ravel()[grid.cell[plan_points]] = True
-    outline = candidates & (
-        (ndimage.maximum_filter(centre_class, size=3) != ndimage.minimum_filter(centre_class, size=3))
-        | (plan_occupied & (centre_class <= 0))
-    )
-    o_rows, o_cols = np.nonzero(outline)
-    ox, oy = grid.centres(o_rows, o_cols)
-    offsets = (np.arange(SUBSAMPLES) - (SUBSAMPLES - 1) / 2) * gs / SUBSAMPLES
-    sx = (ox[:, None, None] + offsets[None, None, :]).repeat(SUBSAMPLES, axis=1)
-    sy = (oy[:, None, None] + offsets[None, :, None]).repeat(SUBSAMPLES, axis=2)
-    sample_class = classify(np.column_stack([sx.ravel(), sy.ravel()])).reshape(len(o_rows), SUBSAMPLES * SUBSAMPLES)
-    return _PlanCover(centre_class, plan_points, (o_rows, o_cols), sample_class)
-
-
-@dataclass
-class _Site:
-    """What every object's measurement needs from the whole site, in the registered frame."""
-
-    grid: _Grid
-    params: MeasureParams
-    plane: Plane
-    ground_height: np.ndarray  # (ny, nx) ground surface height, NaN where no ground point
-    debris_halo: np.ndarray  # (ny, nx) near any debris: never ground for a ring
-    unsurveyed: np.ndarray  # no point of any class within UNSURVEYED_GAP_M; padded by _ring_pad() cells
-    to_site: Callable[[np.ndarray], np.ndarray]  # registered frame -> input coordinates
-    outline_sigma: float = 0.0  # m, one sigma of the outline's position (beyond the rasterisation)
-    scale_sigma: float = 0.0  # one sigma of the cloud's scale, a fraction
-
-
-def _object_near(site: _Site, name: str, fx: np.ndarray, fy: np.ndarray) -> str:
-    """How a warning names an object: its class and where its footprint's cells are, in the input's frame."""
-    where = site.to_site(np.array([[fx.mean(), fy.mean(), 0.0]]))[0]
-    return f"{name} object near ({where[0]:.1f}, {where[1]:.1f})"
-
-
-def _local_base(site: _Site, win: tuple[slice, slice], footprint: np.ndarray, fx: np.ndarray, fy: np.ndarray,
-                name: str, warnings: list[str]) -> tuple[np.ndarray, float, str]:  # fmt: skip
-    """Base height under each footprint cell, its standard error, and which base was used."""
-    from scipy import ndimage
-
-    params, gs = site.params, site.grid.size
-    distance = ndimage.distance_transform_edt(~footprint) * gs
-    ground_w = site.ground_height[win]
-    usable = np.isfinite(ground_w) & ~site.debris_halo[win]
-    width = params.ring_width_m
-    for _ in range(3):  # widen the ring up to 4x where the ground around is mostly hidden
-        ring = usable & (distance > params.ring_gap_m) & (distance <= params.ring_gap_m + width)
-        if ring.sum() >= params.min_ring_cells:
-            break
-        width *= 2
-    n_ring = int(ring.sum())
-    if params.ground == "local" and n_ring >= params.min_ring_cells:
-        rr, rc = np.nonzero(ring)
-        rx, ry = site.grid.centres(rr + win[0].start, rc + win[1].start)
-        coef, keep, ring_rms = fit_height_plane_robust(rx, ry, ground_w[ring])
-        return coef[0] * fx + coef[1] * fy + coef[2], ring_rms / math.sqrt(max(int(keep.sum()), 1)), "local"
-    kind = params.ground
-    if kind == "local":
-        kind = "global-fallback"
-        warnings.append(f"{_object_near(site, name, fx, fy)}: too little ground around it "
-                        "for a local base; used the global plane")  # fmt: skip
-    ring_heights = ground_w[ring] if n_ring else np.array([site.plane.rms])
-    return np.zeros(len(fx)), float(np.sqrt(np.mean(ring_heights**2))), kind
-
-
-def _hidden_ground(q: np.ndarray, cls: np.ndarray, site: _Site, classes: ClassTable, margin: float) -> np.ndarray:
-    """Background points inside a debris object's outline that cannot be ground anyone saw.
-
-    Nobody can see the ground under a plywood stack. Background points there are stereo
-    mismatches of the ground beside it, pushed along their rays under the object, and each one
-    would claim a patch of the object's plan for the ground: on the case study's cloud they took
-    7-18 % off the area of every large stack. So two kinds are left out:
-    - more than `margin` below the object's base (the ring fit the volume uses), `hidden_inset_m`
-      in from the outline (the cells holding the class's points): the stereo smears outlines
-      outward by up to about that much, and the ground beside an object, however noisy, is real
-      ground that must keep its share of the outline cells;
-    - any, deeper inside than `covered_depth_per_height` times the object's height (the 95th
-      percentile of its cells' tops over the base), or the inset if more. The network calls the
-      lower walls of a tall stack background in the oblique views, and those points, at ground
-      level inside the outline, took 10-13 % off the case study's three stacks of 0.7-0.8 m (with
-      the shipped network; -3 to -6 % with this rule). The depth grows with the height because
-      the smear does: a portable toilet's flat plastic roof (2.3 m) spreads up to half a metre
-      wide of its walls in the stereo, and the ground under that margin is real (covered from
-      the inset alone, the toilets came out 28-36 % large with true labels).
-    """
-    from scipy import ndimage
-
-    grid, params = site.grid, site.params
-    square = np.ones((3, 3), bool)
-    base = np.full(grid.shape, -np.inf)
-    min_cells = params.min_object_area_m2 / (grid.size * grid.size)
-    pad = int(math.ceil((params.ring_gap_m + 4 * params.ring_width_m) / grid.size)) + 2
-    inset = max(int(round(params.hidden_inset_m / grid.size)), 1)
-    covered = np.zeros(grid.shape, dtype=bool)
-    for debris in classes.debris:
-        of_class = cls == debris.id
-        occupied = np.zeros(grid.shape, dtype=bool)
-        occupied.ravel()[grid.cell[of_class]] = True
-        class_top = np.full(grid.ny * grid.nx, -np.inf)
-        np.maximum.at(class_top, grid.cell[of_class], q[of_class, 2])
-        class_top = class_top.reshape(grid.shape)
-        labels, _ = ndimage.label(ndimage.binary_fill_holes(ndimage.binary_closing(occupied, square)), square)
-        for k, sl in enumerate(ndimage.find_objects(labels), start=1):
-            win = (slice(max(sl[0].start - pad, 0), min(sl[0].stop + pad, grid.ny)),
-                   slice(max(sl[1].start - pad, 0), min(sl[1].stop + pad, grid.nx)))  # fmt: skip
-            footprint = labels[win] == k
-            if footprint.sum() < min_cells:
-                continue
-            frows, fcols = np.nonzero(footprint)
-            fx, fy = grid.centres(frows + win[0].start, fcols + win[1].start)
-            heights, _, kind = _local_base(site, win, footprint, fx, fy, debris.name, [])
-            # Cells in from the outline (the window's edge counts as outside): more than n of them is what
-            # n erosions with the 3 x 3 square keep, for both depths below.
-            cells_in = ndimage.distance_transform_cdt(np.pad(footprint, 1), metric="chessboard")[1:-1, 1:-1]
-            if kind == "local":
-                inner = cells_in[frows, fcols] > inset
-                window = base[win]
-                window[frows[inner], fcols[inner]] = np.maximum(window[frows[inner], fcols[inner]], heights[inner])
-            rise = class_top[win][frows, fcols] - heights
-            rise = rise[np.isfinite(rise)]
-            if len(rise):
-                reach = min(params.covered_depth_per_height * np.percentile(rise, 95) / grid.size, max(footprint.shape))
-                covered[win] |= cells_in > max(inset, int(round(reach)))
-    ground = np.flatnonzero(cls == 0)
-    hidden = np.zeros(len(q), dtype=bool)
-    hidden[ground] = (q[ground, 2] < base.ravel()[grid.cell[ground]] - margin) | covered.ravel()[grid.cell[ground]]
-    return hidden
-
-
-def _strays_to_neighbours(grid: _Grid, cells: np.ndarray, top: np.ndarray, count: np.ndarray, rise: float,
-                          max_points: int, radius: int = 2) -> np.ndarray:  # fmt: skip
-    """Cell tops with the strays replaced by the median top of the neighbouring cells.
-
-    The top of a sheet stack is flat. A cell whose top stands `rise` over the median of its
-    (2 radius + 1)^2 - 1 neighbours' tops (cells of the same class), on a band of no more than
-    `max_points` points, has a stray point for its top: on the case study's cloud, one point
-    13-18 cm over the stack in 5-8 % of every stack's cells, which made one stack 16 % high.
-    """
-    tops = np.pad(grid.raster(cells, top), radius, constant_values=np.nan)
-    rows, cols = cells // grid.nx + radius, cells % grid.nx + radius
-    shifts = [(dr, dc) for dr in range(-radius, radius + 1) for dc in range(-radius, radius + 1) if dr or dc]
-    around = np.stack([tops[rows + dr, cols + dc] for dr, dc in shifts], axis=1)
-    some = np.isfinite(around).any(axis=1)
-    median = np.full(len(cells), np.nan)
-    median[some] = np.nanmedian(around[some], axis=1)
-    stray = some & (count <= max_points) & (top > median + rise)
-    return np.where(stray, median, top)
-
-
-def may_extend_beyond_cloud(unsurveyed_share: float) -> bool:
-    """Whether so much of an object's surroundings is unsurveyed that part of the object may be too."""
-    return unsurveyed_share > MAX_UNSURVEYED_SHARE
-
-
-def _unsurveyed_share(site: _Site, win: tuple[slice, slice], footprint: np.ndarray) -> float:
-    """Share of the cells within UNSURVEYED_RING_M of the footprint that the cloud does not reach."""
-    from scipy import ndimage
-
-    r = _ring_pad(site.grid.size)
-    # Beyond the grid is beyond the cloud: the padding counts as unsurveyed.
-    padded = np.pad(footprint, r)
-    near = ndimage.distance_transform_edt(~padded) * site.grid.size
-    ring = (near > 0) & (near <= UNSURVEYED_RING_M)
-    around = site.unsurveyed[win[0].start:win[0].stop + 2 * r, win[1].start:win[1].stop + 2 * r]
-    return float(around[ring].mean()) if ring.any() else 0.0
-
-
-def _ring_pad(gs: float) -> int:
-    return int(math.ceil(UNSURVEYED_RING_M / gs)) + 1
-
-
 def _measure_component(
     site: _Site,
     win: tuple[slice, slice],
@@ -672,14 +260,11 @@ def _measure_component(
     area = gs * gs * float(weights.sum())
     h_mean = float(weighted.sum() / max(weights.sum(), 1e-12))
     filled_flat = filled[footprint]
-    s_outline = math.hypot(gs / SUBSAMPLES / math.sqrt(12.0), site.outline_sigma)
-    s_edge = s_outline * _perimeter_cells(footprint) * gs * h_mean
-    s_top = gs * gs * math.sqrt(float(top_var[measured].sum()))
-    s_fill = 0.5 * gs * gs * float(weighted[filled_flat].sum())
-    s_scale = 3.0 * site.scale_sigma * volume  # volumes go with the scale cubed
     return {
         "volume": volume,
-        "volume_err": math.sqrt(s_edge**2 + (area * s_base) ** 2 + s_top**2 + s_fill**2 + s_scale**2),
+        "volume_err": volume_error(gs, _perimeter_cells(footprint), h_mean, area, s_base,
+                                   float(top_var[measured].sum()), float(weighted[filled_flat].sum()), volume,
+                                   site.outline_sigma, site.scale_sigma),  # fmt: skip
         "area": area,
         "height": float(heights.max()),
         # The plausibility check's height: a few stray points over a sparse cloud's object make its
@@ -719,7 +304,6 @@ def measure_cloud(
 ) -> MeasureResult:
     """Find each debris object and measure it. `where` names the input in error messages."""
     from scipy import ndimage
-    from tqdm import tqdm
 
     params = params or MeasureParams()
     validate_labelled(cloud, classes, where, params.grid_size)
@@ -775,61 +359,79 @@ def measure_cloud(
                         f"use --grid-size {finest:g} or more")  # fmt: skip
     records: list[dict] = []
     point_record = np.full(len(cloud), -1, dtype=np.int64)  # index into records
-    min_cells = params.min_object_area_m2 / (gs * gs) - 1e-9
-    pad = int(math.ceil((params.ring_gap_m + 4 * params.ring_width_m) / gs)) + 2
     for debris in classes.debris:
         of_class = cls == debris.id
         if not of_class.any():
             continue
-        # A round section's top is a crest, not a plane: a band as wide as the noise reaches down its
-        # sides. A girder's top is its flat flange, and the narrow band's median rides on the noise.
-        t_band = params.top_band_m if debris.shape == "rod" and debris.envelope_fill < 1.0 else wide_band
-        t_cells, t_top, t_std, t_count = _group_stats(grid.cell[of_class], q[of_class, 2], t_band, True)
-        if debris.shape == "sheet":
-            t_top = _strays_to_neighbours(grid, t_cells, t_top, t_count, max(params.stray_rise_m, 2 * t_band),
-                                          params.stray_max_points)  # fmt: skip
-        top = grid.raster(t_cells, t_top)
-        top_var = grid.raster(t_cells, t_std**2 / t_count, 0.0)
-        occupied = np.zeros(grid.shape, dtype=bool)
-        occupied.ravel()[grid.cell[plan.plan_points[cls[plan.plan_points] == debris.id]]] = True
-        # Objects connect through any cell that holds their points, and closing bridges the one-cell
-        # gaps of a sparse cloud; their area comes from the coverage, not from this mask.
-        closed = ndimage.binary_closing((plan.centre_class == debris.id) | occupied, structure=square)
-        mask = ndimage.binary_fill_holes(closed)
-        labels, n_labels = ndimage.label(mask, structure=square)
-        if n_labels == 0:
-            continue
-        cover = plan.coverage(debris.id)
-        cover[mask & ~closed] = 1.0  # enclosed holes: unseen, but inside the object
-        # Cells just outside a component that still hold part of the object join it, as do the
-        # points of this class in them.
-        spread = ndimage.grey_dilation(labels, size=(3, 3))
-        labels_ext = np.where(labels > 0, labels, np.where(cover > 0, spread, 0))
-        point_label = np.where(labels > 0, labels, spread).ravel()[grid.cell[of_class]]
-        counts = np.bincount(point_label, minlength=n_labels + 1)
-        areas = np.bincount(labels.ravel(), weights=cover.ravel(), minlength=n_labels + 1)
-        remap = np.full(n_labels + 1, -1, dtype=np.int64)
-        slices = ndimage.find_objects(labels)
-        for k in tqdm(range(1, n_labels + 1), desc=f"measure {debris.name}", disable=None if progress else True,
-                      leave=False):  # fmt: skip
-            if areas[k] < min_cells or counts[k] < params.min_object_points:
-                continue
-            sl = slices[k - 1]
-            win = (slice(max(sl[0].start - pad, 0), min(sl[0].stop + pad, grid.ny)),
-                   slice(max(sl[1].start - pad, 0), min(sl[1].stop + pad, grid.nx)))  # fmt: skip
-            record = _measure_component(site, win, labels_ext[win] == k, cover[win], top[win], top_var[win],
-                                        debris.name, warnings)  # fmt: skip
-            if record is not None:
-                if debris.shape == "rod":  # by its section's shape where that fits (core/rods.py)
-                    measure_rod(record, q[of_class][point_label == k], debris.envelope_fill < 1.0, noise,
-                                site.outline_sigma, site.scale_sigma)  # fmt: skip
-                record["class"] = debris
-                remap[k] = len(records)
-                records.append(record)
-        point_record[of_class] = remap[point_label]
+        index = _measure_class(site, debris, q, cls, plan, noise, wide_band, records, warnings, progress)
+        if index is not None:
+            point_record[of_class] = index
     result = _result(records, point_record, xyz, q, plane, params, warnings, site.outline_sigma, scale)
     check_plausibility(result, cloud, classes)
     return result
+
+
+def _measure_class(site: _Site, debris: DebrisClass, q: np.ndarray, cls: np.ndarray, plan: _PlanCover,
+                   noise: float, wide_band: float, records: list[dict], warnings: list[str],
+                   progress: bool) -> np.ndarray | None:  # fmt: skip
+    """The objects of one debris class (steps 2, 3 and 5 of the module docstring, and each object's base and
+    volume): their records appended to `records`, and for each point of the class the index of its object's
+    record (-1: none); None where the class makes no object."""
+    from scipy import ndimage
+    from tqdm import tqdm
+
+    grid, params = site.grid, site.params
+    gs = grid.size
+    square = np.ones((3, 3), bool)
+    min_cells = params.min_object_area_m2 / (gs * gs) - 1e-9
+    pad = int(math.ceil((params.ring_gap_m + 4 * params.ring_width_m) / gs)) + 2
+    of_class = cls == debris.id
+    # A round section's top is a crest, not a plane: a band as wide as the noise reaches down its
+    # sides. A girder's top is its flat flange, and the narrow band's median rides on the noise.
+    t_band = params.top_band_m if debris.shape == "rod" and debris.envelope_fill < 1.0 else wide_band
+    t_cells, t_top, t_std, t_count = _group_stats(grid.cell[of_class], q[of_class, 2], t_band, True)
+    if debris.shape == "sheet":
+        t_top = _strays_to_neighbours(grid, t_cells, t_top, t_count, max(params.stray_rise_m, 2 * t_band),
+                                      params.stray_max_points)  # fmt: skip
+    top = grid.raster(t_cells, t_top)
+    top_var = grid.raster(t_cells, t_std**2 / t_count, 0.0)
+    occupied = np.zeros(grid.shape, dtype=bool)
+    occupied.ravel()[grid.cell[plan.plan_points[cls[plan.plan_points] == debris.id]]] = True
+    # Objects connect through any cell that holds their points, and closing bridges the one-cell
+    # gaps of a sparse cloud; their area comes from the coverage, not from this mask.
+    closed = ndimage.binary_closing((plan.centre_class == debris.id) | occupied, structure=square)
+    mask = ndimage.binary_fill_holes(closed)
+    labels, n_labels = ndimage.label(mask, structure=square)
+    if n_labels == 0:
+        return None
+    cover = plan.coverage(debris.id)
+    cover[mask & ~closed] = 1.0  # enclosed holes: unseen, but inside the object
+    # Cells just outside a component that still hold part of the object join it, as do the
+    # points of this class in them.
+    spread = ndimage.grey_dilation(labels, size=(3, 3))
+    labels_ext = np.where(labels > 0, labels, np.where(cover > 0, spread, 0))
+    point_label = np.where(labels > 0, labels, spread).ravel()[grid.cell[of_class]]
+    counts = np.bincount(point_label, minlength=n_labels + 1)
+    areas = np.bincount(labels.ravel(), weights=cover.ravel(), minlength=n_labels + 1)
+    remap = np.full(n_labels + 1, -1, dtype=np.int64)
+    slices = ndimage.find_objects(labels)
+    for k in tqdm(range(1, n_labels + 1), desc=f"measure {debris.name}", disable=None if progress else True,
+                  leave=False):  # fmt: skip
+        if areas[k] < min_cells or counts[k] < params.min_object_points:
+            continue
+        sl = slices[k - 1]
+        win = (slice(max(sl[0].start - pad, 0), min(sl[0].stop + pad, grid.ny)),
+               slice(max(sl[1].start - pad, 0), min(sl[1].stop + pad, grid.nx)))  # fmt: skip
+        record = _measure_component(site, win, labels_ext[win] == k, cover[win], top[win], top_var[win],
+                                    debris.name, warnings)  # fmt: skip
+        if record is not None:
+            if debris.shape == "rod":  # by its section's shape where that fits (stages/rods.py)
+                measure_rod(record, q[of_class][point_label == k], debris.envelope_fill < 1.0, noise,
+                            site.outline_sigma, site.scale_sigma)  # fmt: skip
+            record["class"] = debris
+            remap[k] = len(records)
+            records.append(record)
+    return remap[point_label]
 
 
 def check_plausibility(result: MeasureResult, cloud: PointCloud, classes: ClassTable) -> None:
@@ -852,37 +454,6 @@ def check_plausibility(result: MeasureResult, cloud: PointCloud, classes: ClassT
     if n_unclassified:
         result.warnings.append(f"{n_unclassified} of {len(result.objects)} objects do not fit their class or were "
                                "not seen as it by the photos: listed as unclassified, not ranked")  # fmt: skip
-
-
-def cloud_scale_sigma(cloud: PointCloud, params: MeasureParams, where: str) -> float | None:
-    """One sigma of the cloud's scale (a fraction): `params.scale_sigma`, else what the reconstruction
-    wrote in the cloud's metadata; None when neither says (an imported or older cloud)."""
-    if params.scale_sigma is not None:
-        return float(params.scale_sigma)
-    value = cloud.meta.get("scale_sigma")
-    if value is None:
-        return None
-    if isinstance(value, bool) or not isinstance(value, int | float) or not 0 <= value < 1:
-        raise InputError(f"{where}: scale_sigma in the metadata must be a fraction from 0 to 1, got {value!r}")
-    return float(value)
-
-
-def outline_sigma(debris_spacing_m: float, params: MeasureParams) -> float:
-    """One sigma of an outline's position (m): `outline_sigma_m`, else spacings of the debris points."""
-    if params.outline_sigma_m is not None:
-        return float(params.outline_sigma_m)
-    return params.outline_sigma_spacings * debris_spacing_m
-
-
-def debris_spacing(xyz: np.ndarray, is_ground: np.ndarray) -> float:
-    """Median nearest-neighbour distance of the debris points (m); 0 with fewer than two distinct ones."""
-    from ..stages.project import point_spacing
-
-    try:
-        # The debris surfaces are what is outlined; the ground's sampling can differ (trees, shadows).
-        return point_spacing(xyz[~is_ground])
-    except InputError:  # there is no outline to place
-        return 0.0
 
 
 def _result(
@@ -942,3 +513,76 @@ def _result(
         volume_lut[obj.id] = obj.volume_m3
     volume = np.where(on_object, volume_lut[np.maximum(instance, 0)], 0.0).astype(np.float32)
     return MeasureResult(objects, instance, volume, plane, params, warnings, outline_sigma_m, scale_sigma)
+
+
+# Per-object facts risk needs beyond debris.csv: a rod's length, and volume and mass unrounded.
+OBJECT_EXTRAS = ("id", "class_id", "volume_m3", "mass_kg", "length_m", "width_m", "base", "filled_share",
+                 "unsurveyed_share", "unclassified_reason", "mean_confidence", "mean_views", "top_roughness_m",
+                 "top_height_m", "volume_method")
+
+
+def measured_cloud(cloud: PointCloud, result: MeasureResult, rows: list[dict]) -> PointCloud:
+    """measure's cloud: the input with each point's object and volume, and the digest of `rows`, the
+    table written after it."""
+    out = cloud.with_fields(instance=result.instance, volume=result.volume)
+    out.meta = {
+        "stage": "measure",
+        # debris.csv is written after this cloud: a reader can tell it belongs (io/debris_table.py)
+        MEASURE_DIGEST: table_digest(MEASURE_COLUMNS, rows),
+        **result.summary(),
+        "objects": [
+            {k: v for k, v in asdict(o).items() if k in OBJECT_EXTRAS} for o in result.objects
+        ],
+    }
+    return out
+
+
+def table_rows(result: MeasureResult) -> list[dict]:
+    """The rows of debris.csv, one per object, in the measure columns."""
+    return [
+        {
+            "id": o.id, "class": UNCLASSIFIED if o.is_unclassified else o.class_name, "n_points": o.n_points,
+            "x": o.x, "y": o.y, "z": o.z, "footprint_m2": o.footprint_m2, "height_m": o.height_m,
+            "volume_m3": o.volume_m3, "volume_err_m3": o.volume_err_m3,
+            "mass_kg": None if o.is_unclassified else o.mass_kg, "labelled_as": o.class_name,
+            "unclassified_reason": o.unclassified_reason, "volume_method": o.volume_method,
+        }  # fmt: skip
+        for o in result.objects
+    ]
+
+
+def write_outputs(outdir: str | os.PathLike[str], cloud: PointCloud, result: MeasureResult) -> WorkDir:
+    """Write measured.ply, then debris.csv, into the work folder `outdir`, after removing what risk made of
+    the previous table (risk.ply and the heatmaps). Returns the work folder."""
+    work = WorkDir(outdir)
+    # What risk made of the previous table goes first: an interruption then leaves measure's old pair,
+    # or its new cloud before its new table, which readers refuse as not belonging together.
+    for stale in (work.risk, *work.heatmaps()):
+        stale.unlink(missing_ok=True)
+    rows = table_rows(result)
+    write_ply(work.measured, measured_cloud(cloud, result, rows))
+    write_table(work.debris_table, list(MEASURE_COLUMNS), rows)
+    return work
+
+
+def summary_line(result: MeasureResult, n_points: int) -> str:
+    """The line measure prints before its table: the ground, and how many points the objects hold."""
+    n_debris = int(np.count_nonzero(result.instance > 0))
+    return (f"ground: slope {result.ground_plane.slope_deg:.2f} deg, fit rms {result.ground_plane.rms * 100:.1f} cm; "
+            f"{len(result.objects)} objects from {n_debris} of {n_points} points; base: {result.params.ground}")
+
+
+def print_table(result: MeasureResult, stream: TextIO | None = None) -> None:
+    """The objects as measure prints them: unclassified ones in brackets, with the first one's reason."""
+    stream = stream or sys.stdout
+    print(f"{'id':>3} {'class':<16} {'volume m3':>10} {'+-':>7} {'mass kg':>9} {'footprint m2':>12} "
+          f"{'height m':>8}  x, y (m)", file=stream)  # fmt: skip
+    for o in result.objects:
+        name = f"({o.class_name})" if o.is_unclassified else o.class_name
+        mass = f"{'-':>9}" if o.is_unclassified else f"{o.mass_kg:>9.1f}"
+        print(f"{o.id:>3} {name:<16} {o.volume_m3:>10.3f} {o.volume_err_m3:>7.3f} {mass} "
+              f"{o.footprint_m2:>12.2f} {o.height_m:>8.2f}  {o.x:.1f}, {o.y:.1f}", file=stream)  # fmt: skip
+    unclassified = [o for o in result.objects if o.is_unclassified]
+    if unclassified:
+        print(f"in brackets: {len(unclassified)} unclassified (not ranked), the first: #{unclassified[0].id} "
+              f"{unclassified[0].unclassified_reason}", file=stream)  # fmt: skip
