@@ -44,9 +44,12 @@ def test_run_finds_every_object_and_measures_the_stacks(run_dir, capsys):
     assert result["debris_label_iou_mean"] > 0.7, result["label_iou"]
     for obj in result["objects"]:
         if obj["class"] == "plywood":  # every stack here is 0.5 m3 or more
-            # Seen: -4.6 to -0.2 % (the noise-wide band costs the demo's stacks 1 to 3 points and
-            # saves 26 on the sparser tiny site); 6 % leaves room for the stereo's scatter.
-            assert abs(obj["volume_error"]) < 0.06, obj
+            # The measuring's error, apart from the GPS's scale (checked above): seen -2.2 to +2.6 %
+            # (the noise-wide band costs the demo's stacks 1 to 3 points); 5 % leaves room for the
+            # stereo's scatter. As measured, the run's scale (1.1 to 1.3 % small) adds -3 to -4 % in
+            # volume, which put a stack at -6.2 % against the 6 % this test had on the raw volumes.
+            assert abs(obj["volume_error_true_scale"]) < 0.05, obj
+            assert abs(obj["volume_error"]) < 0.09, obj
 
 
 def test_run_records_itself_and_resumes(run_dir, capsys):

@@ -176,6 +176,9 @@ def evaluate(workdir: str | os.PathLike[str], sitedir: str | os.PathLike[str], c
             "true_volume_m3": true_v, "volume_m3": row["volume_m3"], "volume_error": row["volume_m3"] / true_v - 1,
             "volume_err_m3": row["volume_err_m3"],
         })  # fmt: skip
+        if sim is not None:
+            # The measuring's own error: the volume had the georeference's scale been right.
+            objects[-1]["volume_error_true_scale"] = row["volume_m3"] * sim.scale**3 / true_v - 1
     missed = [true_objects[i]["name"] for i in range(len(true_objects)) if i not in matched_t]
     false = [rows[i]["id"] for i in range(len(rows)) if i not in matched_r]
 
