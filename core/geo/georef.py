@@ -1,8 +1,9 @@
 """Georeferencing: WGS84, a local east-north-up frame in metres, UTM, and robust similarity fits.
 
-Everything is vectorised numpy with WGS84 constants, so no projection library is needed:
+Geodetic, ECEF and ENU are vectorised numpy with WGS84 constants, so that they also run inside
+Blender's Python, which has no pyproj (the add-on imports this module through io/exif.py):
 - geodetic (lat, lon in degrees, ellipsoidal height in m) <-> ECEF <-> local ENU around an origin;
-- UTM (EPSG 326zz north, 327zz south) by Krueger's series to sixth order (well under 1 mm in a zone);
+- UTM (EPSG 326zz north, 327zz south) through pyproj (geo/crs.py, imported when first called);
 - a similarity (scale, rotation, translation) between two point sets (Umeyama), and a robust one
   (RANSAC on minimal triples with local optimisation on the inliers) for camera centres vs GPS;
 - the two sidecar formats OpenDroneMap uses, which survey people already have:
@@ -119,27 +120,7 @@ class LocalFrame:
         return cls(round(float(la[0]), 6), round(float(lo[0]), 6), float(np.round(hh[0])))
 
 
-# --- UTM (transverse Mercator, Krueger series) -----------------------------------------------
-
-_N = WGS84_F / (2.0 - WGS84_F)
-_A_RECT = WGS84_A / (1.0 + _N) * (1.0 + _N**2 / 4.0 + _N**4 / 64.0 + _N**6 / 256.0)
-_ALPHA = (
-    _N / 2 - 2 * _N**2 / 3 + 5 * _N**3 / 16 + 41 * _N**4 / 180 - 127 * _N**5 / 288 + 7891 * _N**6 / 37800,
-    13 * _N**2 / 48 - 3 * _N**3 / 5 + 557 * _N**4 / 1440 + 281 * _N**5 / 630 - 1983433 * _N**6 / 1935360,
-    61 * _N**3 / 240 - 103 * _N**4 / 140 + 15061 * _N**5 / 26880 + 167603 * _N**6 / 181440,
-    49561 * _N**4 / 161280 - 179 * _N**5 / 168 + 6601661 * _N**6 / 7257600,
-    34729 * _N**5 / 80640 - 3418889 * _N**6 / 1995840,
-    212378941 * _N**6 / 319334400,
-)
-_BETA = (
-    _N / 2 - 2 * _N**2 / 3 + 37 * _N**3 / 96 - _N**4 / 360 - 81 * _N**5 / 512 + 96199 * _N**6 / 604800,
-    _N**2 / 48 + _N**3 / 15 - 437 * _N**4 / 1440 + 46 * _N**5 / 105 - 1118711 * _N**6 / 3870720,
-    17 * _N**3 / 480 - 37 * _N**4 / 840 - 209 * _N**5 / 4480 + 5569 * _N**6 / 90720,
-    4397 * _N**4 / 161280 - 11 * _N**5 / 504 - 830251 * _N**6 / 7257600,
-    4583 * _N**5 / 161280 - 108847 * _N**6 / 3991680,
-    20648693 * _N**6 / 638668800,
-)
-_E = np.sqrt(WGS84_E2)
+# --- UTM (through pyproj: geo/crs.py) -------------------------------------------------------
 
 
 def utm_zone_of_epsg(epsg: int) -> tuple[int, bool] | None:
@@ -152,44 +133,20 @@ def utm_zone_of_epsg(epsg: int) -> tuple[int, bool] | None:
 
 
 def utm_from_geodetic(lat: np.ndarray, lon: np.ndarray, zone: int, south: bool) -> tuple[np.ndarray, np.ndarray]:
-    """Easting and northing (m) in a given UTM zone."""
-    phi = np.radians(np.asarray(lat, np.float64))
-    lam = np.radians(np.asarray(lon, np.float64) - (6.0 * zone - 183.0))
-    t = np.sinh(np.arctanh(np.sin(phi)) - _E * np.arctanh(_E * np.sin(phi)))
-    xi = np.arctan2(t, np.cos(lam))
-    eta = np.arctanh(np.sin(lam) / np.sqrt(1.0 + t * t))
-    x, y = eta.copy(), xi.copy()
-    for j, a in enumerate(_ALPHA, start=1):
-        x += a * np.cos(2 * j * xi) * np.sinh(2 * j * eta)
-        y += a * np.sin(2 * j * xi) * np.cosh(2 * j * eta)
-    easting = 500000.0 + UTM_K0 * _A_RECT * x
-    northing = UTM_K0 * _A_RECT * y + (10000000.0 if south else 0.0)
-    return easting, northing
+    """Easting and northing (m) in a given WGS84 UTM zone (PROJ's transverse Mercator, via geo/crs.py)."""
+    from .crs import from_lonlat, utm_epsg
+
+    return from_lonlat(utm_epsg(zone, south), lon, lat)
 
 
 def geodetic_from_utm(
     easting: np.ndarray, northing: np.ndarray, zone: int, south: bool
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Latitude and longitude (degrees) of UTM coordinates."""
-    xi = (np.asarray(northing, np.float64) - (10000000.0 if south else 0.0)) / (UTM_K0 * _A_RECT)
-    eta = (np.asarray(easting, np.float64) - 500000.0) / (UTM_K0 * _A_RECT)
-    xi_, eta_ = xi.copy(), eta.copy()
-    for j, b in enumerate(_BETA, start=1):
-        xi_ -= b * np.sin(2 * j * xi) * np.cosh(2 * j * eta)
-        eta_ -= b * np.cos(2 * j * xi) * np.sinh(2 * j * eta)
-    chi = np.arcsin(np.sin(xi_) / np.cosh(eta_))
-    lam = np.arctan2(np.sinh(eta_), np.cos(xi_))
-    # Conformal latitude -> geodetic latitude by fixed-point iteration on the isometric latitude.
-    t0 = np.tan(chi)
-    t = t0.copy()
-    for _ in range(6):
-        sigma = np.sinh(_E * np.arctanh(_E * t / np.sqrt(1.0 + t * t)))
-        tc = t * np.sqrt(1.0 + sigma * sigma) - sigma * np.sqrt(1.0 + t * t)
-        dt = (t0 - tc) / np.sqrt(1.0 + tc * tc) * (1.0 + (1.0 - WGS84_E2) * t * t) / (
-            (1.0 - WGS84_E2) * np.sqrt(1.0 + t * t)
-        )
-        t = t + dt
-    return np.degrees(np.arctan(t)), np.degrees(lam) + (6.0 * zone - 183.0)
+    """Latitude and longitude (degrees) of WGS84 UTM coordinates (via geo/crs.py)."""
+    from .crs import to_lonlat, utm_epsg
+
+    lon, lat = to_lonlat(utm_epsg(zone, south), easting, northing)
+    return lat, lon
 
 
 # --- Coordinate reference systems of the sidecar files -----------------------------------------
