@@ -557,8 +557,8 @@ def write_outputs(outdir: str | os.PathLike[str], cloud: PointCloud, result: Mea
     work = WorkDir(outdir)
     # What risk made of the previous table goes first: an interruption then leaves measure's old pair,
     # or its new cloud before its new table, which readers refuse as not belonging together.
-    for stale in (work.risk, *work.heatmaps()):
-        stale.unlink(missing_ok=True)
+    for stale in (*work.root.glob(WorkDir.RISK), *work.heatmaps()):  # none under a path that is not a folder
+        stale.unlink()
     rows = table_rows(result)
     write_ply(work.measured, measured_cloud(cloud, result, rows))
     write_table(work.debris_table, list(MEASURE_COLUMNS), rows)

@@ -19,11 +19,26 @@ Both models report U_f and the lowest category whose lower-bound speed reaches i
 from __future__ import annotations
 
 import math
+import os
 import re
 from dataclasses import dataclass
 
+import numpy as np
+
 from ..errors import InputError
-from ..io.tables import Category, DebrisClass
+from ..io.debris_table import (
+    MEASURE_COLUMNS,
+    RISK_DIGEST,
+    check_table_for,
+    is_unclassified,
+    read_table,
+    table_digest,
+    write_table,
+)
+from ..io.plyio import PointCloud, read_ply, write_ply
+from ..io.tables import Category, ClassTable, DebrisClass
+from ..pipeline.workdir import WorkDir
+from .heatmap import render_heatmap, shared_range, site_backdrop
 
 AIR_DENSITY_KG_M3 = 1.225  # ISA sea level
 GRAVITY_M_S2 = 9.80665
@@ -39,6 +54,7 @@ class WindCase:
     key: str  # column stem: "ke_cat3" or "ke"
     speed_mps: float
     label: str
+    category: int | None = None  # the Saffir-Simpson category; None for a speed given
 
 
 def wind_cases(wind: str | None, categories: tuple[Category, ...]) -> list[WindCase]:
@@ -62,7 +78,8 @@ def wind_cases(wind: str | None, categories: tuple[Category, ...]) -> list[WindC
 
 
 def _category_case(c: Category) -> WindCase:
-    return WindCase(f"ke_cat{c.number}", c.lower_mps, f"Category {c.number} (>= {c.lower_mps:.1f} m/s, {c.mph} mph)")
+    return WindCase(f"ke_cat{c.number}", c.lower_mps, f"Category {c.number} (>= {c.lower_mps:.1f} m/s, {c.mph} mph)",
+                    c.number)
 
 
 @dataclass(frozen=True)
@@ -140,3 +157,106 @@ def urgency(flies_from_cat: int, design_ke_j: float) -> tuple[int, float]:
     the design category (category 3, the first major hurricane).
     """
     return (int(flies_from_cat) or 99, -float(design_ke_j))
+
+
+def rate_workdir(outdir: str | os.PathLike[str], classes: ClassTable, categories: tuple[Category, ...],
+                 cases: list[WindCase], model: str, flight_distance_m: float = DEFAULT_FLIGHT_DISTANCE_M,
+                 heatmaps: bool = True) -> list[dict]:  # fmt: skip
+    """risk's stage in a work folder after measure: each object's energy per case, written as risk.ply (the
+    energies per point) and then debris.csv with the energy columns, and last the heatmaps. Returns the rows
+    of the table as written."""
+    if not flight_distance_m > 0:
+        raise InputError(f"--flight-distance must be > 0, got {flight_distance_m}")
+    work = WorkDir(outdir)
+    rows = read_table(work.debris_table)
+    cloud = read_ply(work.measured)
+    if not cloud.has("instance"):
+        raise InputError(f"{work.measured}: no 'instance' property (run `debris-twin measure` first)")
+    check_table_for(rows, cloud.meta, work.measured)
+    out_rows, ke_lut = _rated_rows(work, rows, cloud.meta, classes, categories, cases, model, flight_distance_m)
+    instance = np.asarray(cloud.points["instance"]).astype(np.int64)
+    if instance.max(initial=-1) > max((r["id"] for r in rows), default=0):
+        raise InputError(f"{work.measured}: instance ids beyond those in {WorkDir.DEBRIS_TABLE} (rerun measure)")
+    index = np.maximum(instance, 0)
+    per_point = {case.key: np.where(instance > 0, ke_lut[case.key][index], 0.0).astype(np.float32) for case in cases}
+    risk_cloud = cloud.with_fields(**per_point)
+    risk_cloud.meta = {**cloud.meta, "stage": "risk", "risk_model": model,
+                       "wind": {case.key: case.speed_mps for case in cases},
+                       "flight_distance_m": flight_distance_m}  # fmt: skip
+    columns = list(MEASURE_COLUMNS) + [f"{case.key}_J" for case in cases] + ["flies_from_cat", "u_flight_mps"]
+    risk_cloud.meta[RISK_DIGEST] = table_digest(columns, out_rows)  # the table follows this cloud
+    # Heatmaps of another wind or an earlier table would show in the report as this run's.
+    for stale in work.heatmaps():
+        stale.unlink()
+    write_ply(work.risk, risk_cloud)
+    write_table(work.debris_table, columns, out_rows)
+    # The heatmaps come last: an interruption leaves the new pair without them, never old ones beside it.
+    if heatmaps:
+        _write_heatmaps(work, cloud, rows, cases, per_point, model)
+    return out_rows
+
+
+def _rated_rows(work: WorkDir, rows: list[dict], meta: dict, classes: ClassTable, categories: tuple[Category, ...],
+                cases: list[WindCase], model: str,
+                flight_distance_m: float) -> tuple[list[dict], dict[str, np.ndarray]]:  # fmt: skip
+    """The table's rows with each case's energy, the flight speed and category, and per case each object
+    id's energy (for the points)."""
+    extras = {o["id"]: o for o in meta.get("objects", [])}
+    by_name = {c.name: c for c in classes.classes}
+    out_rows = []
+    max_id = max((r["id"] for r in rows), default=0)
+    ke_lut = {case.key: np.zeros(max_id + 1) for case in cases}
+    for row in rows:
+        if is_unclassified(row):
+            # No class, so no density, unit or flight threshold: not rated rather than rated as what it is not.
+            out_rows.append({**{c: row[c] for c in MEASURE_COLUMNS}, **{f"{case.key}_J": None for case in cases},
+                             "flies_from_cat": None, "u_flight_mps": None})  # fmt: skip
+            continue
+        debris = by_name.get(row["class"])
+        if debris is None or not debris.is_debris:
+            raise InputError(f"{work.debris_table}: object {row['id']}: class {row['class']!r} not in the table")
+        extra = extras.get(row["id"], {})
+        length = float(extra.get("length_m", 0.0))
+        volume = float(extra.get("volume_m3", row["volume_m3"]))
+        mass = float(extra.get("mass_kg", row["mass_kg"]))
+        missile = missile_of(debris, volume, mass, length)
+        out = {c: row[c] for c in MEASURE_COLUMNS}
+        for case in cases:
+            ke = kinetic_energy(model, debris, mass, missile, case.speed_mps, flight_distance_m)
+            out[f"{case.key}_J"] = ke
+            ke_lut[case.key][row["id"]] = ke
+        out["flies_from_cat"] = flies_from_category(missile.u_flight_mps, categories)
+        out["u_flight_mps"] = missile.u_flight_mps
+        out_rows.append(out)
+    return out_rows, ke_lut
+
+
+def _write_heatmaps(work: WorkDir, cloud: PointCloud, rows: list[dict], cases: list[WindCase],
+                    per_point: dict[str, np.ndarray], model: str) -> None:  # fmt: skip
+    """One heatmap per case (heatmap_cat<N>.png, or heatmap_ke.png for a speed given), on one shared scale."""
+    xyz = cloud.xyz
+    rgb = None
+    if all(cloud.has(c) for c in ("red", "green", "blue")):
+        rgb = np.column_stack([cloud.points[c] for c in ("red", "green", "blue")])
+    value_range = shared_range(list(per_point.values()))
+    labels = [(r["x"], r["y"], str(r["id"])) for r in rows if not is_unclassified(r)]
+    backdrop = site_backdrop(xyz, rgb)
+    for case in cases:
+        path = work.heatmap(case.category) if case.category is not None else work.heatmap_ke
+        render_heatmap(path, xyz, rgb, per_point[case.key], value_range, f"{case.label}, {model} model", labels,
+                       backdrop)  # fmt: skip
+
+
+def ranking_lines(rows: list[dict], cases: list[WindCase], model: str) -> list[str]:
+    """risk's console table: the rated objects by their energy at the middle case, largest first (kJ)."""
+    key = cases[len(cases) // 2].key
+    ranked = sorted((r for r in rows if not is_unclassified(r)), key=lambda r: -r[f"{key}_J"])
+    header = " ".join(f"{case.key.replace('ke_', ''):>10}" for case in cases)
+    lines = [f"risk model: {model}; ranked by KE at {cases[len(cases) // 2].label}",
+             f"{'rank':>4} {'id':>3} {'class':<16} {'mass kg':>9} {'U_f m/s':>8} {'flies':>5} {header}  (KE in kJ)"]
+    for rank, r in enumerate(ranked, start=1):
+        energies = " ".join(f"{r[f'{case.key}_J'] / 1000:>10.2f}" for case in cases)
+        flies = r["flies_from_cat"] or "-"
+        lines.append(f"{rank:>4} {r['id']:>3} {r['class']:<16} {r['mass_kg']:>9.1f} {r['u_flight_mps']:>8.1f} "
+                     f"{flies!s:>5} {energies}")  # fmt: skip
+    return lines
