@@ -151,9 +151,9 @@ def test_patch_size_follows_point_density(site):
 
 @pytest.mark.parametrize("camera", [PINHOLE, OPENCV], ids=["pinhole", "opencv"])
 def test_frustum_culling_of_point_columns_drops_no_point_in_view(site, camera, monkeypatch):
-    from debris_twin.stages import project
+    from debris_twin.stages import project, project_geometry
 
-    monkeypatch.setattr(project, "TILE_POINTS", 200)  # a fine grid: many columns at the image edges
+    monkeypatch.setattr(project_geometry, "TILE_POINTS", 200)  # a fine grid: many columns at the image edges
     cloud = project._TiledCloud(site.xyz)
     culled_some = False
     for view in sc.survey(camera):

@@ -1,14 +1,13 @@
-"""`debris-twin project`: depth-aware projection of 2D class labels onto the point cloud."""
+"""`debris-twin project`: depth-aware projection of 2D class labels onto the point cloud (stages/project.py)."""
 
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
 from ..errors import InputError
-from ..stages.project import DEFAULT_DEPTH_TOL, OCCLUSION_MODES
+from ..stages.project import DEFAULT_DEPTH_TOL, OCCLUSION_MODES, project_files, summary_line
 
 HELP = "give every point the class the images see at it, counting only views where it is visible"
 
@@ -53,10 +52,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..io.cameras import read_model
-    from ..io.plyio import read_ply, write_ply
     from ..io.tables import load_classes
-    from ..stages.project import project_cloud
 
     started = time.perf_counter()
     occlusion = args.occlusion or ("depthmaps" if args.depthmaps else "zbuffer")
@@ -66,13 +62,12 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("--occlusion depthmaps needs --depthmaps DIR")
     output = Path(args.output)
     table = load_classes(args.classes)
-    views = read_model(args.model)
-    cloud = read_ply(args.cloud)
-    labelled, projection = project_cloud(
-        cloud,
-        views,
+    projection, n_points, n_views = project_files(
+        args.cloud,
+        args.model,
         args.labels,
-        table=table,
+        output,
+        table,
         probs=args.probs,
         occlusion=occlusion,
         depthmaps=args.depthmaps,
@@ -81,16 +76,5 @@ def run(args: argparse.Namespace) -> int:
         save_depth=args.save_depth,
         progress=True,
     )
-    for warning in projection.warnings:
-        print(f"debris-twin project: warning: {warning}", file=sys.stderr)
-    write_ply(output, labelled)
-    seen = int((projection.n_views > 0).sum())
-    t = projection.timings
-    print(
-        f"project: {len(cloud)} points, {len(projection.views_used)} of {len(views)} views, "
-        f"{100.0 * seen / max(len(cloud), 1):.1f}% of points seen; occlusion {occlusion}; "
-        f"label reading {t['read_s']:.1f} s, projection {t['project_s']:.1f} s, depth maps and visibility "
-        f"{t['depth_s']:.1f} s, fusion {t['fusion_s']:.1f} s (summed over the threads), "
-        f"total {time.perf_counter() - started:.1f} s; wrote {output}"
-    )
+    print(summary_line(projection, n_points, n_views, occlusion, time.perf_counter() - started, output))
     return 0

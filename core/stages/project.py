@@ -37,6 +37,9 @@ p = HARD_LABEL_P on its class and the rest spread over the others (Kimera-Semant
 confidence = the fused posterior of the label. Points seen by no view get class 0, confidence 0.
 A probability file holds one array (or one named 'probs') of the image's size; its channels are the
 class table's classes in id order, unless an array 'class_ids' names the class of each channel.
+
+Here: the visibility test and the fusion; project_inputs.py finds and checks what each view brings,
+project_geometry.py projects the cloud into a view and builds its z-buffer.
 """
 
 from __future__ import annotations
@@ -45,20 +48,22 @@ import os
 import sys
 import time
 from collections import deque
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from itertools import islice
-from pathlib import Path, PurePosixPath
+from pathlib import Path
 
 import numpy as np
 
 from ..errors import InputError
-from ..io.atomic import atomic_write
-from ..io.cameras import Camera, View
+from ..io.cameras import View
 from ..io.plyio import PointCloud
 from ..io.tables import ClassTable, load_classes
-from ..stages.mvs import colmap_array_header, default_workers
+from .mvs import default_workers
+from .project_geometry import _full_res, _save_depth, _TiledCloud, _zbuffer
+from .project_inputs import Source, _check_labels, _check_probs, _read_label_image, _read_probs, _Source, _view_depth
+from .project_inputs import read_depth_map as read_depth_map  # where tests and reconstruct have found it
 
 OCCLUSION_MODES = ("zbuffer", "depthmaps", "none")
 DEFAULT_DEPTH_TOL = 0.01
@@ -67,11 +72,7 @@ PATCH_FACTOR = 3.0
 MAX_PATCH = 64
 HARD_LABEL_P = 0.9
 PROB_FLOOR = 1e-4
-NEAR_M = 1e-3
-TILE_POINTS = 4096  # points per column of the culling grid, on average
 _MAX_LISTED = 10
-
-Source = str | os.PathLike | Mapping[str, np.ndarray] | None
 
 
 @dataclass
@@ -116,234 +117,6 @@ def default_patch(focal_px: float, spacing_m: float, depth_m: float) -> int:
     return int(np.clip(round(PATCH_FACTOR * focal_px * spacing_m / depth_m), 1, MAX_PATCH))
 
 
-class _Source:
-    """Per-view arrays from a directory (files keyed by image stem) or a mapping stem -> array."""
-
-    def __init__(self, obj: Source, what: str, patterns: Sequence[str]) -> None:
-        self.what = what
-        self.patterns = patterns
-        self.mapping: Mapping[str, np.ndarray] | None = None
-        self.directory: Path | None = None
-        if isinstance(obj, Mapping):
-            self.mapping = obj
-        elif obj is not None:
-            self.directory = Path(obj)
-            if not self.directory.is_dir():
-                raise InputError(f"{self.directory}: no such {what} directory")
-
-    def __bool__(self) -> bool:
-        return self.mapping is not None or self.directory is not None
-
-    @property
-    def where(self) -> str:
-        return str(self.directory) if self.directory is not None else f"the given {self.what}"
-
-    def find(self, view: View) -> tuple[np.ndarray | Path, str] | None:
-        if self.mapping is not None:
-            value = self.mapping.get(view.stem)
-            return None if value is None else (np.asarray(value), f"{self.what} for view {view.name}")
-        assert self.directory is not None
-        name = PurePosixPath(view.name)
-        for pattern in self.patterns:
-            # The image's relative path first (names may hold folders), then its bare stem.
-            nested = pattern.format(stem=str(name.with_suffix("")), name=str(name))
-            flat = pattern.format(stem=view.stem, name=name.name)
-            for candidate in (nested, flat) if nested != flat else (flat,):
-                path = self.directory / candidate
-                if path.is_file():
-                    return path, str(path)
-        return None
-
-
-def _read_label_image(path: Path) -> np.ndarray:
-    from PIL import Image, UnidentifiedImageError
-
-    try:
-        with Image.open(path) as image:
-            mode = image.mode
-            array = np.asarray(image)
-    except (OSError, UnidentifiedImageError, ValueError) as exc:
-        raise InputError(f"{path}: unreadable label image ({exc})") from None
-    # 'P' (palette) images store the index, which is the class id; colour images are not class ids.
-    if mode not in ("L", "P") or array.ndim != 2 or array.dtype != np.uint8:
-        raise InputError(f"{path}: label image must be single-channel 8-bit class ids, got mode {mode}")
-    return array
-
-
-def _read_probs(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
-    try:
-        with np.load(path, allow_pickle=False) as npz:
-            keys = list(npz.keys())
-            ids = npz["class_ids"] if "class_ids" in keys else None
-            arrays = [k for k in keys if k != "class_ids"]
-            key = "probs" if "probs" in arrays else (arrays[0] if len(arrays) == 1 else None)
-            if key is None:
-                raise InputError(f"{path}: expected one probability array (or 'probs'), found {keys}")
-            return npz[key], ids
-    except InputError:
-        raise
-    except (OSError, ValueError, EOFError) as exc:
-        raise InputError(f"{path}: unreadable probability file ({exc})") from None
-
-
-def read_depth_map(path: str | os.PathLike[str]) -> np.ndarray:
-    """A depth map as float32 H x W: .npy, or COLMAP's binary format ('W&H&C&' then float32 rows)."""
-    path = Path(path)
-    if path.suffix == ".npy":
-        try:
-            depth = np.load(path, allow_pickle=False)
-        except (OSError, ValueError, EOFError) as exc:
-            raise InputError(f"{path}: unreadable depth map ({exc})") from None
-        if depth.ndim != 2 or depth.dtype.kind not in "fiu":
-            raise InputError(
-                f"{path}: depth map must be a 2-D numeric array, got {depth.dtype} {depth.shape}"
-            )
-        return depth.astype(np.float32, copy=False)
-    width, height, channels, offset = colmap_array_header(path)
-    if channels != 1 or width <= 0 or height <= 0:
-        raise InputError(
-            f"{path}: COLMAP depth map must have 1 channel, header says {width}x{height}x{channels}"
-        )
-    expected = offset + 4 * width * height
-    if path.stat().st_size != expected:
-        raise InputError(
-            f"{path}: {path.stat().st_size} bytes, a {width}x{height} depth map needs {expected}"
-        )
-    return np.fromfile(path, dtype="<f4", offset=offset).reshape(height, width)
-
-
-def _check_view_array(array: np.ndarray, view: View, where: str, what: str) -> None:
-    cam = view.camera
-    if array.shape[-2:] != (cam.height, cam.width):
-        h, w = array.shape[-2:] if array.ndim >= 2 else (0, 0)
-        raise InputError(
-            f"{where}: {what} is {w}x{h} but image {view.name} is {cam.width}x{cam.height} in the model"
-        )
-
-
-class _TiledCloud:
-    """The points sorted into columns of a horizontal grid, so that a view projects only the columns
-    its frustum can reach (a nadir view of a survey sees a small part of the site).
-
-    Coordinates are stored relative to their mean as float32 (3, N): that keeps millimetres on any
-    site and the rows contiguous for R @ P. Results are in this sorted order; `order` maps back.
-    """
-
-    def __init__(self, xyz: np.ndarray) -> None:
-        n = len(xyz)
-        finite = np.isfinite(xyz).all(axis=1)
-        self.origin = xyz[finite].mean(axis=0) if finite.any() else np.zeros(3)
-        local = (xyz - self.origin).astype(np.float32)
-        side = int(np.clip(np.sqrt(n / TILE_POINTS), 1, 64))
-        tile = np.full(n, side * side, dtype=np.int64)  # non-finite points go to a last, unused tile
-        if finite.any():
-            lo, hi = local[finite, :2].min(axis=0), local[finite, :2].max(axis=0)
-            cell = np.floor((local[finite, :2] - lo) / np.maximum(hi - lo, 1e-6) * side).astype(np.int64)
-            cell = np.clip(cell, 0, side - 1)
-            tile[finite] = cell[:, 0] * side + cell[:, 1]
-        self.order = np.argsort(tile, kind="stable")
-        self.P = np.ascontiguousarray(local[self.order].T)
-        counts = np.bincount(tile, minlength=side * side + 1)[: side * side]
-        starts = np.cumsum(counts) - counts
-        keep = counts > 0
-        self.starts, self.counts = starts[keep], counts[keep]
-        self.n_finite = int(counts.sum())
-        finite_part = self.P[:, : self.n_finite]  # reduceat's last range would run into the non-finite points
-        lo = np.minimum.reduceat(finite_part, self.starts, axis=1) if len(self.starts) else np.zeros((3, 0))
-        hi = np.maximum.reduceat(finite_part, self.starts, axis=1) if len(self.starts) else np.zeros((3, 0))
-        # (tiles, 8, 3) corners of each column's bounding box.
-        pick = np.array([[i >> 2 & 1, i >> 1 & 1, i & 1] for i in range(8)], dtype=bool)
-        self.corners = np.where(pick[None], hi.T[:, None, :], lo.T[:, None, :]).astype(np.float64)
-        self._bounds: dict = {}
-
-    def _frustum(self, cam: Camera) -> tuple[float, float, float, float] | None:
-        """Normalised image extents (x_min, x_max, y_min, y_max), or None when culling is not safe."""
-        if cam not in self._bounds:
-            w, h = cam.width, cam.height
-            edge = np.linspace(0, 1, 65)
-            border = np.concatenate([
-                np.column_stack([edge * w, np.zeros_like(edge)]), np.column_stack([edge * w, np.full_like(edge, h)]),
-                np.column_stack([np.zeros_like(edge), edge * h]), np.column_stack([np.full_like(edge, w), edge * h]),
-            ])  # fmt: skip
-            xd, yd = (border[:, 0] - cam.cx) / cam.fx, (border[:, 1] - cam.cy) / cam.fy
-            x, y = cam.undistort(xd, yd)
-            back = cam.distort(x, y)
-            exact = np.isfinite(x).all() and np.abs(back[0] - xd).max() < 1e-6 and np.abs(back[1] - yd).max() < 1e-6
-            # A 5 % margin covers the distortion between the sampled border points.
-            pad = 0.05 * max(np.ptp(x), np.ptp(y)) if exact else 0.0
-            bounds = (x.min() - pad, x.max() + pad, y.min() - pad, y.max() + pad)
-            self._bounds[cam] = bounds if exact else None
-        return self._bounds[cam]
-
-    def select(self, view: View) -> np.ndarray | None:
-        """Sorted-order indices of the points in columns that may be in view; None for all points."""
-        bounds = self._frustum(view.camera)
-        if bounds is None or len(self.starts) == 0:
-            return None
-        x0, x1, y0, y1 = bounds
-        c = self.corners @ view.R.T + (view.R @ self.origin + view.t)
-        x, y, z = c[..., 0], c[..., 1], c[..., 2]
-        out = (
-            (z <= NEAR_M).all(axis=1) | (x > x1 * z).all(axis=1) | (x < x0 * z).all(axis=1)
-            | (y > y1 * z).all(axis=1) | (y < y0 * z).all(axis=1)
-        )  # fmt: skip
-        if not out.any():
-            return None  # non-finite points, if any, fail every comparison later
-        starts, counts = self.starts[~out], self.counts[~out]
-        total = int(counts.sum())
-        offsets = np.repeat(starts - (np.cumsum(counts) - counts), counts)
-        return np.arange(total, dtype=np.int64) + offsets
-
-    def project(self, view: View) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Sorted-order indices of the points inside the image, their pixel column, row and depth."""
-        cam = view.camera
-        sel = self.select(view)
-        P = self.P if sel is None else self.P[:, sel]
-        t = view.R @ self.origin + view.t
-        R = view.R.astype(np.float32)
-        z = R[2] @ P + np.float32(t[2])
-        front = np.flatnonzero(z > NEAR_M)
-        if len(front) < len(z):
-            P, z = P[:, front], z[front]
-        else:
-            front = None
-        x = (R[0] @ P + np.float32(t[0])) / z
-        y = (R[1] @ P + np.float32(t[1])) / z
-        if cam.has_distortion:
-            fold = x * x + y * y < cam.max_radius2
-            x, y = cam.distort(x, y)
-            x = np.where(fold, x, np.float32(np.inf))
-        u = x * np.float32(cam.fx) + np.float32(cam.cx)
-        v = y * np.float32(cam.fy) + np.float32(cam.cy)
-        inside = np.flatnonzero((u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height))
-        # Truncation is floor here since u, v >= 0; pixel c covers [c, c + 1) as in COLMAP.
-        col = np.minimum(u[inside].astype(np.int32), cam.width - 1)
-        row = np.minimum(v[inside].astype(np.int32), cam.height - 1)
-        idx = inside if front is None else front[inside]
-        if sel is not None:
-            idx = sel[idx]
-        return idx, col, row, z[inside]
-
-
-def _zbuffer(col: np.ndarray, row: np.ndarray, z: np.ndarray, view: View, patch: int) -> np.ndarray:
-    """Nearest depth per patch, (ceil(H / patch), ceil(W / patch)) float32, inf where no point falls."""
-    gw = -(-view.camera.width // patch)
-    gh = -(-view.camera.height // patch)
-    grid = np.full(gh * gw, np.inf, dtype=np.float32)
-    np.minimum.at(grid, (row // patch) * gw + col // patch, z)
-    return grid.reshape(gh, gw)
-
-
-def _full_res(grid: np.ndarray, patch: int, view: View) -> np.ndarray:
-    full = np.repeat(np.repeat(grid, patch, axis=0), patch, axis=1)[: view.camera.height, : view.camera.width]
-    return np.where(np.isfinite(full), full, 0).astype(np.float32)
-
-
-def _save_depth(directory: Path, view: View, depth: np.ndarray) -> None:
-    with atomic_write(directory / f"{view.stem}.npy", "wb") as handle:
-        np.save(handle, np.ascontiguousarray(depth, dtype=np.float32))
-
-
 def _listing(names: Sequence[str]) -> str:
     shown = ", ".join(names[:_MAX_LISTED])
     return shown + (f" and {len(names) - _MAX_LISTED} more" if len(names) > _MAX_LISTED else "")
@@ -371,9 +144,53 @@ def project_labels(
     Views are read and projected in `workers` threads (default: one per core); the result does not
     depend on their number.
     """
-    from tqdm import tqdm
-
     t_start = time.perf_counter()
+    setup, xyz = _setup(xyz, views, labels, table, probs, occlusion, depthmaps, patch, depth_tol, save_depth)
+    n = len(xyz)
+    evidence = np.zeros((n, setup.n_classes), dtype=np.float32)
+    seen = np.zeros(n, dtype=np.int32)
+    result = Projection(np.zeros(n, np.uint8), np.zeros(n, np.float32), np.zeros(n, np.uint16))
+    no_probs, (t_read, t_proj, t_depth, t_fuse) = _add_views(setup, views, workers, progress, evidence, seen, result)
+    _check_views_used(setup, views, result, no_probs)
+    t3 = time.perf_counter()
+    _fuse(setup, evidence, seen, result)
+    t_fuse += time.perf_counter() - t3
+    result.timings = {
+        "read_s": t_read,
+        "project_s": t_proj,
+        "depth_s": t_depth,
+        "fusion_s": t_fuse,
+        "total_s": time.perf_counter() - t_start,
+    }
+    return result
+
+
+@dataclass(frozen=True)
+class _Setup:
+    """What the reading and projection of every view shares: read only, so that views run in threads."""
+
+    label_src: _Source
+    prob_src: _Source
+    depth_src: _Source
+    occlusion: str
+    table: ClassTable
+    n_classes: int
+    column_of: np.ndarray  # evidence column of each class id (256), -1 where the table has none
+    valid_id: np.ndarray  # column_of >= 0
+    log_mode: bool  # with probabilities: the evidence is a sum of log-probabilities
+    hard: np.ndarray | None  # log_mode: a label image's log-probabilities per labelled class
+    cloud: _TiledCloud  # evidence and counts are in its sorted order
+    needs_grid: bool
+    patch: int | None
+    spacing: float | None
+    depth_tol: float
+    save_dir: Path | None
+
+
+def _setup(xyz: np.ndarray, views: Sequence[View], labels: Source, table: ClassTable | None, probs: Source,
+           occlusion: str, depthmaps: Source, patch: int | None, depth_tol: float,
+           save_depth: str | os.PathLike[str] | None) -> tuple[_Setup, np.ndarray]:  # fmt: skip
+    """project_labels' options checked, and what every view needs from them; and the points as float64."""
     table = table if table is not None else load_classes()
     if occlusion not in OCCLUSION_MODES:
         raise InputError(f"occlusion must be one of {', '.join(OCCLUSION_MODES)}, got {occlusion!r}")
@@ -399,116 +216,47 @@ def project_labels(
     xyz = np.asarray(xyz, dtype=np.float64)
     if xyz.ndim != 2 or xyz.shape[1] != 3:
         raise InputError(f"points must be an (N, 3) array, got shape {xyz.shape}")
-    n = len(xyz)
     ids = table.ids
     n_classes = len(ids)
     column_of = np.full(256, -1, dtype=np.int64)
     column_of[ids] = np.arange(n_classes)
-    valid_id = column_of >= 0
     log_mode = bool(prob_src)
+    hard = None
     if log_mode:
         hard = np.full((n_classes, n_classes), np.log((1 - HARD_LABEL_P) / max(n_classes - 1, 1)), np.float32)
         np.fill_diagonal(hard, np.log(HARD_LABEL_P))
-    evidence = np.zeros((n, n_classes), dtype=np.float32)
-    seen = np.zeros(n, dtype=np.int32)
-
-    cloud = _TiledCloud(xyz)  # evidence and counts below are in its sorted order
+    cloud = _TiledCloud(xyz)
     needs_grid = occlusion == "zbuffer" or (occlusion == "none" and save_dir is not None)
     spacing = point_spacing(xyz) if needs_grid and patch is None else None
-    result = Projection(np.zeros(n, np.uint8), np.zeros(n, np.float32), np.zeros(n, np.uint16))
+    setup = _Setup(label_src, prob_src, depth_src, occlusion, table, n_classes, column_of, column_of >= 0, log_mode,
+                   hard, cloud, needs_grid, patch, spacing, depth_tol, save_dir)  # fmt: skip
+    return setup, xyz
+
+
+def _add_views(setup: _Setup, views: Sequence[View], workers: int | None, progress: bool, evidence: np.ndarray,
+               seen: np.ndarray, result: Projection) -> tuple[list[str], tuple[float, ...]]:  # fmt: skip
+    """Every view's evidence added to `evidence` and `seen`, in view order; the views used, skipped and their
+    patches in `result`. Returns the views without probabilities (log_mode) and the summed times of reading,
+    projection, depth and fusion."""
+    from tqdm import tqdm
+
     no_probs: list[str] = []
     t_proj = t_depth = t_read = t_fuse = 0.0
-
-    def gather(view: View) -> tuple[View, tuple | None]:
-        """Read and project one view; touches nothing shared, so views can run in threads."""
-        t0 = time.perf_counter()
-        lab_hit = label_src.find(view) if label_src else None
-        prob_hit = prob_src.find(view) if prob_src else None
-        depth_hit = depth_src.find(view) if occlusion == "depthmaps" else None
-        if (lab_hit is None and prob_hit is None) or (occlusion == "depthmaps" and depth_hit is None):
-            return view, None
-        label_img = prob_img = prob_ids = None
-        if prob_hit is not None:
-            prob_img, prob_ids = (
-                (prob_hit[0], None) if isinstance(prob_hit[0], np.ndarray) else _read_probs(prob_hit[0])
-            )
-            prob_img, columns = _check_probs(prob_img, prob_ids, view, prob_hit[1], table, column_of)
-        else:
-            label_img = lab_hit[0] if isinstance(lab_hit[0], np.ndarray) else _read_label_image(lab_hit[0])
-            _check_labels(label_img, view, lab_hit[1], table, valid_id)
-        depth_map = None
-        if depth_hit is not None:
-            depth_map = depth_hit[0] if isinstance(depth_hit[0], np.ndarray) else read_depth_map(depth_hit[0])
-            if depth_map.ndim != 2:
-                raise InputError(f"{depth_hit[1]}: depth map must be 2-D, got shape {depth_map.shape}")
-            sx, sy = depth_map.shape[1] / view.camera.width, depth_map.shape[0] / view.camera.height
-            if abs(sx - sy) > 0.02 * max(sx, sy):
-                # A smaller map (COLMAP's max_image_size) keeps the aspect; another one is another image.
-                raise InputError(
-                    f"{depth_hit[1]}: depth map is {depth_map.shape[1]}x{depth_map.shape[0]}, not a scaled "
-                    f"{view.camera.width}x{view.camera.height} like image {view.name}"
-                )
-            depth_map = depth_map.astype(np.float32, copy=False)
-        t1 = time.perf_counter()
-
-        idx, col, row, z = cloud.project(view)
-        t_p = time.perf_counter() - t1
-        cam = view.camera
-        grid = None
-        view_patch = 1
-        if needs_grid:
-            if patch is None:
-                step = max(1, len(z) // 20000)
-                depth_typ = float(np.median(z[::step])) if len(z) else 0.0
-                view_patch = default_patch(cam.focal, spacing, depth_typ)
-            else:
-                view_patch = patch
-            grid = _zbuffer(col, row, z, view, view_patch)
-        if occlusion == "zbuffer":
-            tol = depth_tol + SLOPE_FACTOR * view_patch / cam.focal
-            nearest = grid[row // view_patch, col // view_patch]
-            keep = np.flatnonzero(z <= nearest * np.float32(1 + tol))
-        elif occlusion == "depthmaps":
-            tol = depth_tol + SLOPE_FACTOR / cam.focal
-            dh, dw = depth_map.shape
-            if (dh, dw) == (cam.height, cam.width):
-                d = depth_map[row, col]
-            else:
-                d = depth_map[(row * dh) // cam.height, (col * dw) // cam.width]
-            keep = np.flatnonzero((d > 0) & (z <= d * np.float32(1 + tol)))
-        else:
-            keep = np.arange(len(idx))
-        idx, col, row = idx[keep], col[keep], row[keep]
-        if save_dir is not None:
-            _save_depth(save_dir, view, depth_map if grid is None else _full_res(grid, view_patch, view))
-        t2 = time.perf_counter()
-        if prob_img is not None:
-            p = prob_img[:, row, col].astype(np.float32).T  # (n_visible, C_file)
-            # Classes without a channel in the file get the floor: the segmenter said they are not there.
-            contribution = np.full((len(idx), n_classes), np.log(PROB_FLOOR), dtype=np.float32)
-            contribution[:, columns] = np.log(np.maximum(p, PROB_FLOOR))
-        elif log_mode:
-            contribution = hard[column_of[label_img[row, col]]]
-        else:
-            contribution = column_of[label_img[row, col]]
-        times = (t1 - t0, t_p, t2 - t1 - t_p, time.perf_counter() - t2)
-        return view, (idx, contribution, prob_img is None, view_patch if needs_grid else None, times)
-
     workers = max(1, min(workers or default_workers(), len(views)))
     bar = tqdm(total=len(views), desc="project", unit="view", disable=None if progress else True, file=sys.stderr)
     with ThreadPoolExecutor(workers) as pool:
-        # numpy releases the GIL in the heavy steps of `gather` (on the case study 205 s of work took
+        # numpy releases the GIL in the heavy steps of `_gather` (on the case study 205 s of work took
         # 106 s on 2 cores). A few views ahead keep the cores busy while this thread adds the finished
         # ones up in view order, so the sums (and the labels) do not depend on the number of threads.
         pending: deque = deque()
         queue = iter(views)
         for view in islice(queue, 2 * workers):
-            pending.append(pool.submit(gather, view))
+            pending.append(pool.submit(_gather, setup, view))
         while pending:
             view, got = pending.popleft().result()
             following = next(queue, None)
             if following is not None:
-                pending.append(pool.submit(gather, following))
+                pending.append(pool.submit(_gather, setup, following))
             bar.update()
             if got is None:
                 result.skipped.append(view.name)
@@ -517,7 +265,7 @@ def project_labels(
             t2 = time.perf_counter()
             if view_patch is not None:
                 result.patch_px[view.name] = view_patch
-            if hard_labels and log_mode:
+            if hard_labels and setup.log_mode:
                 no_probs.append(view.name)
             if contribution.ndim == 2:
                 evidence[idx] += contribution
@@ -531,7 +279,93 @@ def project_labels(
             t_depth += times[2]
             t_fuse += times[3] + time.perf_counter() - t2
     bar.close()
+    return no_probs, (t_read, t_proj, t_depth, t_fuse)
 
+
+def _gather(setup: _Setup, view: View) -> tuple[View, tuple | None]:
+    """Read and project one view; touches nothing shared, so views can run in threads."""
+    t0 = time.perf_counter()
+    read = _read_view(setup, view)
+    if read is None:
+        return view, None
+    label_img, prob_img, columns, depth_map = read
+    t1 = time.perf_counter()
+
+    idx, col, row, z = setup.cloud.project(view)
+    t_p = time.perf_counter() - t1
+    keep, grid, view_patch = _visible(setup, view, col, row, z, depth_map)
+    idx, col, row = idx[keep], col[keep], row[keep]
+    if setup.save_dir is not None:
+        _save_depth(setup.save_dir, view, depth_map if grid is None else _full_res(grid, view_patch, view))
+    t2 = time.perf_counter()
+    if prob_img is not None:
+        p = prob_img[:, row, col].astype(np.float32).T  # (n_visible, C_file)
+        # Classes without a channel in the file get the floor: the segmenter said they are not there.
+        contribution = np.full((len(idx), setup.n_classes), np.log(PROB_FLOOR), dtype=np.float32)
+        contribution[:, columns] = np.log(np.maximum(p, PROB_FLOOR))
+    elif setup.log_mode:
+        contribution = setup.hard[setup.column_of[label_img[row, col]]]
+    else:
+        contribution = setup.column_of[label_img[row, col]]
+    times = (t1 - t0, t_p, t2 - t1 - t_p, time.perf_counter() - t2)
+    return view, (idx, contribution, prob_img is None, view_patch if setup.needs_grid else None, times)
+
+
+def _read_view(setup: _Setup, view: View) -> tuple | None:
+    """(label image, probabilities, their evidence columns, depth map) of a view, those it does not have None;
+    None when it has no labels (or no depth map where the visibility test needs one)."""
+    lab_hit = setup.label_src.find(view) if setup.label_src else None
+    prob_hit = setup.prob_src.find(view) if setup.prob_src else None
+    depth_hit = setup.depth_src.find(view) if setup.occlusion == "depthmaps" else None
+    if (lab_hit is None and prob_hit is None) or (setup.occlusion == "depthmaps" and depth_hit is None):
+        return None
+    label_img = prob_img = columns = None
+    if prob_hit is not None:
+        hit = prob_hit[0]
+        prob_img, prob_ids = (hit, None) if isinstance(hit, np.ndarray) else _read_probs(hit)
+        prob_img, columns = _check_probs(prob_img, prob_ids, view, prob_hit[1], setup.table, setup.column_of)
+    else:
+        label_img = lab_hit[0] if isinstance(lab_hit[0], np.ndarray) else _read_label_image(lab_hit[0])
+        _check_labels(label_img, view, lab_hit[1], setup.table, setup.valid_id)
+    depth_map = _view_depth(view, depth_hit) if depth_hit is not None else None
+    return label_img, prob_img, columns, depth_map
+
+
+def _visible(setup: _Setup, view: View, col: np.ndarray, row: np.ndarray, z: np.ndarray,
+             depth_map: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None, int]:  # fmt: skip
+    """Which of a view's projected points it sees (indices into them), its z-buffer (None without one) and
+    the z-buffer's patch side."""
+    cam = view.camera
+    grid = None
+    view_patch = 1
+    if setup.needs_grid:
+        if setup.patch is None:
+            step = max(1, len(z) // 20000)
+            depth_typ = float(np.median(z[::step])) if len(z) else 0.0
+            view_patch = default_patch(cam.focal, setup.spacing, depth_typ)
+        else:
+            view_patch = setup.patch
+        grid = _zbuffer(col, row, z, view, view_patch)
+    if setup.occlusion == "zbuffer":
+        tol = setup.depth_tol + SLOPE_FACTOR * view_patch / cam.focal
+        nearest = grid[row // view_patch, col // view_patch]
+        keep = np.flatnonzero(z <= nearest * np.float32(1 + tol))
+    elif setup.occlusion == "depthmaps":
+        tol = setup.depth_tol + SLOPE_FACTOR / cam.focal
+        dh, dw = depth_map.shape
+        if (dh, dw) == (cam.height, cam.width):
+            d = depth_map[row, col]
+        else:
+            d = depth_map[(row * dh) // cam.height, (col * dw) // cam.width]
+        keep = np.flatnonzero((d > 0) & (z <= d * np.float32(1 + tol)))
+    else:
+        keep = np.arange(len(z))
+    return keep, grid, view_patch
+
+
+def _check_views_used(setup: _Setup, views: Sequence[View], result: Projection, no_probs: list[str]) -> None:
+    """Refuse a projection that no view labelled; warn of the views skipped and of those without probabilities."""
+    label_src, prob_src, depth_src, occlusion = setup.label_src, setup.prob_src, setup.depth_src, setup.occlusion
     if not result.views_used:
         raise InputError(
             f"none of the {len(views)} views has a label image in {label_src.where}"
@@ -551,76 +385,20 @@ def project_labels(
             f"p={HARD_LABEL_P} on the labelled class: {_listing(no_probs)}"
         )
 
-    t3 = time.perf_counter()
+
+def _fuse(setup: _Setup, evidence: np.ndarray, seen: np.ndarray, result: Projection) -> None:
+    """Each point's class, confidence and view count from its evidence, into `result` in the input's order."""
     best = np.argmax(evidence, axis=1)
     top = np.take_along_axis(evidence, best[:, None], axis=1)[:, 0]
-    if log_mode:
+    if setup.log_mode:
         confidence = 1.0 / np.exp(evidence - top[:, None]).sum(axis=1)
     else:
         confidence = top / np.maximum(seen, 1)
     unseen = seen == 0
-    result.labels[cloud.order] = np.where(unseen, 0, ids[best])
-    result.confidence[cloud.order] = np.where(unseen, 0.0, np.clip(confidence, 0.0, 1.0))
-    result.n_views[cloud.order] = np.minimum(seen, np.iinfo(np.uint16).max)
-    t_fuse += time.perf_counter() - t3
-    result.timings = {
-        "read_s": t_read,
-        "project_s": t_proj,
-        "depth_s": t_depth,
-        "fusion_s": t_fuse,
-        "total_s": time.perf_counter() - t_start,
-    }
-    return result
-
-
-def _check_labels(image: np.ndarray, view: View, where: str, table: ClassTable, valid_id: np.ndarray) -> None:
-    if image.ndim != 2 or image.dtype != np.uint8:
-        raise InputError(f"{where}: label image must be 2-D uint8 class ids, got {image.dtype} {image.shape}")
-    _check_view_array(image, view, where, "label image")
-    if image.size == 0 or valid_id[: int(image.max()) + 1].all():
-        return  # the usual case, tables with ids 0..K, without the bincount over the whole image
-    present = np.flatnonzero(np.bincount(image.ravel(), minlength=256))
-    unknown = present[~valid_id[present]]
-    if unknown.size:
-        raise InputError(
-            f"{where}: class ids {', '.join(map(str, unknown))} are not in the class table ({table.source})"
-        )
-
-
-def _check_probs(
-    probs: np.ndarray,
-    ids: np.ndarray | None,
-    view: View,
-    where: str,
-    table: ClassTable,
-    column_of: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray]:
-    """The probability array and, per channel, the evidence column of its class."""
-    if probs.ndim != 3 or probs.dtype.kind != "f":
-        raise InputError(
-            f"{where}: probabilities must be a float C x H x W array, got {probs.dtype} {probs.shape}"
-        )
-    _check_view_array(probs, view, where, "probability map")
-    channels = probs.shape[0]
-    if ids is None:
-        # Without 'class_ids' the channels are the table's classes in id order.
-        if channels != len(table.ids):
-            raise InputError(
-                f"{where}: {channels} probability channels but the class table ({table.source}) has "
-                f"{len(table.ids)} classes (add 'class_ids' to say which class each channel is)"
-            )
-        return probs, np.arange(channels)
-    ids = np.asarray(ids).astype(np.int64).ravel()
-    if len(ids) != channels or len(set(ids.tolist())) != len(ids):
-        raise InputError(
-            f"{where}: 'class_ids' must name each of the {channels} channels once, got {ids.tolist()}"
-        )
-    bad = [int(i) for i in ids if not 0 <= i <= 255 or column_of[i] < 0]
-    if bad:
-        raise InputError(
-            f"{where}: class ids {', '.join(map(str, bad))} are not in the class table ({table.source})"
-        )
-    return probs, column_of[ids]
+    order = setup.cloud.order
+    result.labels[order] = np.where(unseen, 0, setup.table.ids[best])
+    result.confidence[order] = np.where(unseen, 0.0, np.clip(confidence, 0.0, 1.0))
+    result.n_views[order] = np.minimum(seen, np.iinfo(np.uint16).max)
 
 
 def project_cloud(
@@ -640,3 +418,35 @@ def project_cloud(
         "skipped": projection.skipped,
     }
     return out, projection
+
+
+def project_files(cloud_path: str | os.PathLike[str], model_dir: str | os.PathLike[str], labels: Source,
+                  output: str | os.PathLike[str], table: ClassTable,
+                  **options: object) -> tuple[Projection, int, int]:  # fmt: skip
+    """project's stage on files: the cloud (PLY) and the COLMAP model read, the cloud labelled (project_cloud's
+    options) and written to `output`, after its warnings. Returns the projection and the numbers of points
+    and of views."""
+    from ..io.cameras import read_model
+    from ..io.plyio import read_ply, write_ply
+
+    views = read_model(model_dir)
+    cloud = read_ply(cloud_path)
+    labelled, projection = project_cloud(cloud, views, labels, table=table, **options)
+    for warning in projection.warnings:
+        print(f"debris-twin project: warning: {warning}", file=sys.stderr)
+    write_ply(output, labelled)
+    return projection, len(cloud), len(views)
+
+
+def summary_line(projection: Projection, n_points: int, n_views: int, occlusion: str, total_s: float,
+                 output: str | os.PathLike[str]) -> str:  # fmt: skip
+    """The line project prints once it has written its cloud: how much was seen, and where the time went."""
+    seen = int((projection.n_views > 0).sum())
+    t = projection.timings
+    return (
+        f"project: {n_points} points, {len(projection.views_used)} of {n_views} views, "
+        f"{100.0 * seen / max(n_points, 1):.1f}% of points seen; occlusion {occlusion}; "
+        f"label reading {t['read_s']:.1f} s, projection {t['project_s']:.1f} s, depth maps and visibility "
+        f"{t['depth_s']:.1f} s, fusion {t['fusion_s']:.1f} s (summed over the threads), "
+        f"total {total_s:.1f} s; wrote {output}"
+    )
