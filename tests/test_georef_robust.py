@@ -27,7 +27,7 @@ from sites import site_module
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENES = ROOT / "scenes"
-STREAM_GPS = 6  # addon/site/pipeline.py's random stream for the GPS
+STREAM_GPS = 6  # addon/site/sitedir.py's random stream for the GPS
 
 
 def _addon():

@@ -14,7 +14,8 @@ from debris_twin.pipeline.workdir import DenseWorkspace, WorkDir, contract_names
 
 ROOT = Path(__file__).resolve().parents[1]
 WORKDIR_MODULE = ROOT / "core" / "pipeline" / "workdir.py"
-CODE = sorted(p for folder in ("core", "addon", "scripts") for p in (ROOT / folder).rglob("*.py") if p != WORKDIR_MODULE)
+CODE = sorted(p for folder in ("core", "addon", "scripts") for p in (ROOT / folder).rglob("*.py")
+              if p != WORKDIR_MODULE)  # fmt: skip
 NAMES = contract_names()
 FILE_NAMES = sorted({v.split("{")[0] for v in NAMES.values() if "." in v or "{" in v} - {""})
 # "images" is also a synthetic site's folder of photos, which is not a work folder.
