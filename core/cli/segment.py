@@ -1,4 +1,5 @@
-"""`debris-twin segment`: a class id per pixel of every image, with the shipped or a user's ONNX model."""
+"""`debris-twin segment`: a class id per pixel of every image, with the shipped or a user's ONNX model
+(stages/segment.py)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ from pathlib import Path
 
 from ..errors import InputError
 from ..io.tables import load_classes
-from ..stages.segment import DEFAULT_MODEL, load_segmenter, segment_folder
+from ..stages.segment import DEFAULT_MODEL, segment_with_model
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -42,13 +43,9 @@ def run(args: argparse.Namespace) -> int:
             raise InputError(f"--{option} {value}: too small")
     if args.ground_sample is not None and not 0 < args.ground_sample < 10:
         raise InputError(f"--ground-sample {args.ground_sample}: not a ground sample in metres per pixel")
-    classes = load_classes(args.classes)
-    model_path = args.model or DEFAULT_MODEL
-    if args.model is None and not DEFAULT_MODEL.is_file():
-        raise InputError(f"{DEFAULT_MODEL}: the shipped model is missing; train it with scripts/train_segmenter.py")
-    model = load_segmenter(model_path, classes, args.threads)
-    summary = segment_folder(args.images, args.outdir, model, args.probs, args.size, args.tile,
-                             args.ground_sample)
+    summary = segment_with_model(args.images, args.outdir, args.model, load_classes(args.classes), args.threads,
+                                 probs=args.probs, size=args.size, tile=args.tile,
+                                 ground_sample=args.ground_sample)  # fmt: skip
     print(f"segmented {summary['segmented']} images, reused {summary['reused']}, "
           f"unreadable {len(summary['unreadable'])}; masks in {args.outdir}")  # fmt: skip
     return 0

@@ -271,6 +271,16 @@ def long_side_for_ground(model: Segmenter, ground_sample_m: float, long_side_px:
     return max(model.stride, int(round(side / model.stride)) * model.stride)
 
 
+def segment_with_model(images_dir: Path, out_dir: Path, model_path: Path | None, classes: ClassTable,
+                       threads: int | None = None, **options: object) -> dict:  # fmt: skip
+    """segment's stage: the model (the shipped one for None) loaded and checked against the class table, then
+    `segment_folder` with `options`. Returns its summary."""
+    if model_path is None and not DEFAULT_MODEL.is_file():
+        raise InputError(f"{DEFAULT_MODEL}: the shipped model is missing; train it with scripts/train_segmenter.py")
+    model = load_segmenter(model_path or DEFAULT_MODEL, classes, threads)
+    return segment_folder(images_dir, out_dir, model, **options)  # type: ignore[arg-type]
+
+
 def segment_folder(
     images_dir: Path,
     out_dir: Path,

@@ -27,6 +27,7 @@ from ..io.cameras import read_model
 from ..io.debris_table import is_unclassified, read_table_for
 from ..io.plyio import GeoOrigin, read_ply
 from ..io.tables import ClassTable, load_categories, load_classes
+from ..pipeline.workdir import WorkDir
 from ..stages.risk import flies_from_category, kinetic_energy, missile_of, urgency
 
 
@@ -107,7 +108,9 @@ def _check_rendered(sitedir: Path) -> None:
 
 def evaluate(workdir: str | os.PathLike[str], sitedir: str | os.PathLike[str], classes: ClassTable | None = None,
              match_m: float = 1.5) -> dict:  # fmt: skip
-    workdir, sitedir = Path(workdir), Path(sitedir)
+    """The run in `workdir` against the truth of the synthetic site in `sitedir` (the module docstring says how);
+    written to the work folder's evaluation.json and returned."""
+    work, sitedir = WorkDir(workdir), Path(sitedir)
     classes = classes or load_classes()
     truth_path = sitedir / "truth" / "objects.json"
     if not truth_path.is_file():
@@ -115,10 +118,10 @@ def evaluate(workdir: str | os.PathLike[str], sitedir: str | os.PathLike[str], c
     _check_rendered(sitedir)
     truth = json.loads(truth_path.read_text())
     site_geo = GeoOrigin(**truth["geo_origin"])
-    run_path = workdir / "risk.ply" if (workdir / "risk.ply").is_file() else workdir / "measured.ply"
+    run_path = work.risk if work.risk.is_file() else work.measured
     measured = read_ply(run_path)
-    all_rows = read_table_for(workdir / "debris.csv", measured.meta, run_path)
-    # An unclassified object is not claimed as debris (core/plausibility.py): it is neither a find nor
+    all_rows = read_table_for(work.debris_table, measured.meta, run_path)
+    # An unclassified object is not claimed as debris (stages/plausibility.py): it is neither a find nor
     # a false object, and a true object that only such an object covers is missed.
     rows = [r for r in all_rows if not is_unclassified(r)]
     unclassified = [r["id"] for r in all_rows if is_unclassified(r)]
@@ -126,35 +129,67 @@ def evaluate(workdir: str | os.PathLike[str], sitedir: str | os.PathLike[str], c
     run_xyz = np.array([[r["x"], r["y"], r["z"]] for r in rows]).reshape(-1, 3)
     run_site = _to_site(run_xyz, measured.geo, site_geo, str(run_path)) if len(rows) else run_xyz
     true_objects = [o for o in truth["objects"] if o["is_debris"]]
+    sim, georef = _camera_similarity(work, sitedir, measured.geo, site_geo)
+    if sim is not None and len(rows):
+        run_site = sim.apply(run_site)
+    objects, offsets, missed, false = _match_objects(true_objects, rows, run_site, match_m)
+
+    result: dict = {"objects": sorted(objects, key=lambda o: o["truth"]), "missed": missed, "false_objects": false,
+                    "unclassified_objects": unclassified, **georef}  # fmt: skip
+    cloud_path = sitedir / "truth" / "cloud.ply"
+    if cloud_path.is_file() and work.labelled.is_file():
+        result.update(_label_comparison(cloud_path, work.labelled, site_geo, sim, offsets, classes))
+    if run_path == work.risk:
+        ranking = _ranking(objects, rows, truth, classes, measured.meta)
+        if ranking is not None:
+            result["ranking"] = ranking
+    errors = [abs(o["volume_error"]) for o in objects]
+    result["summary"] = {"matched": len(objects), "missed": len(missed), "false": len(false),
+                         "unclassified": len(unclassified),
+                         "median_abs_volume_error": float(np.median(errors)) if errors else None,
+                         "stated_error": stated_error_coverage(objects)}  # fmt: skip
+    with atomic_write(work.evaluation, "w") as handle:
+        json.dump(result, handle, indent=2)
+    return result
+
+
+def _camera_similarity(work: WorkDir, sitedir: Path, run_geo: GeoOrigin | None,
+                       site_geo: GeoOrigin) -> tuple[object | None, dict]:  # fmt: skip
+    """The similarity of the run's camera centres onto the true ones (None without both sets of cameras or
+    three photos in common), and its scale error and the cameras' median offset before it."""
     # The run is georeferenced from noisy GPS: with few photos its frame can sit a metre or more off
     # the truth's, and 1 % off in scale. The similarity of its camera centres onto the true ones takes
     # that out before objects and points are paired (without it, the match distance would have to
     # swallow the GPS error).
     true_cams = sitedir / "truth" / "cameras"
-    sim, georef = None, {}
-    if (workdir / "sparse").is_dir() and true_cams.is_dir():
-        run_c, true_c = _camera_centres(workdir / "sparse"), _camera_centres(true_cams)
-        names = sorted(set(run_c) & set(true_c))
-        if len(names) >= 3:
-            src = _to_site(np.array([run_c[n] for n in names]), measured.geo, site_geo, "sparse")
-            dst = np.array([true_c[n] for n in names])
-            # SfM's cameras agree with the true ones to centimetres once the GPS's offset and scale are
-            # taken out; most of them metres off means the run is of another site (or another flight
-            # with the same names). Fitted robustly, so that a bad run's few lost cameras neither drag
-            # the fit nor stop the evaluation that is to show them.
-            try:
-                sim, fits = ransac_similarity(src, dst, MAX_CAMERA_OFF_M)
-            except InputError:  # one flight line: no rotation about it to find; fitted as before
-                sim, fits = umeyama(src, dst, with_scale=True), None
-            if fits is not None and fits.mean() < 0.5:
-                raise InputError(f"{workdir}: its cameras do not fit {sitedir}'s: {int(fits.sum())} of the "
-                                 f"{len(names)} photos of the same names within {MAX_CAMERA_OFF_M:g} m after the best "
-                                 "similarity; is it a run of this site?")  # fmt: skip
-            georef = {"scale_error": float(sim.scale - 1),
-                      "camera_offset_m": float(np.median(np.linalg.norm(src - dst, axis=1)))}  # fmt: skip
-            if len(rows):
-                run_site = sim.apply(run_site)
+    if not (work.sparse.is_dir() and true_cams.is_dir()):
+        return None, {}
+    run_c, true_c = _camera_centres(work.sparse), _camera_centres(true_cams)
+    names = sorted(set(run_c) & set(true_c))
+    if len(names) < 3:
+        return None, {}
+    src = _to_site(np.array([run_c[n] for n in names]), run_geo, site_geo, WorkDir.SPARSE)
+    dst = np.array([true_c[n] for n in names])
+    # SfM's cameras agree with the true ones to centimetres once the GPS's offset and scale are
+    # taken out; most of them metres off means the run is of another site (or another flight
+    # with the same names). Fitted robustly, so that a bad run's few lost cameras neither drag
+    # the fit nor stop the evaluation that is to show them.
+    try:
+        sim, fits = ransac_similarity(src, dst, MAX_CAMERA_OFF_M)
+    except InputError:  # one flight line: no rotation about it to find; fitted as before
+        sim, fits = umeyama(src, dst, with_scale=True), None
+    if fits is not None and fits.mean() < 0.5:
+        raise InputError(f"{work.root}: its cameras do not fit {sitedir}'s: {int(fits.sum())} of the "
+                         f"{len(names)} photos of the same names within {MAX_CAMERA_OFF_M:g} m after the best "
+                         "similarity; is it a run of this site?")  # fmt: skip
+    return sim, {"scale_error": float(sim.scale - 1),
+                 "camera_offset_m": float(np.median(np.linalg.norm(src - dst, axis=1)))}  # fmt: skip
 
+
+def _match_objects(true_objects: list[dict], rows: list[dict], run_site: np.ndarray,
+                   match_m: float) -> tuple[list[dict], list[np.ndarray], list[str], list[int]]:  # fmt: skip
+    """Objects paired by class and plan distance, nearest first, within `match_m`: the pairs, their plan
+    offsets (truth minus run), the true objects missed and the run's false ones."""
     pairs = []
     for ti, obj in enumerate(true_objects):
         for ri, row in enumerate(rows):
@@ -176,61 +211,71 @@ def evaluate(workdir: str | os.PathLike[str], sitedir: str | os.PathLike[str], c
             "true_volume_m3": true_v, "volume_m3": row["volume_m3"], "volume_error": row["volume_m3"] / true_v - 1,
             "volume_err_m3": row["volume_err_m3"],
         })  # fmt: skip
-        if sim is not None:
-            # The measuring's own error: the volume had the georeference's scale been right.
-            objects[-1]["volume_error_true_scale"] = row["volume_m3"] * sim.scale**3 / true_v - 1
     missed = [true_objects[i]["name"] for i in range(len(true_objects)) if i not in matched_t]
     false = [rows[i]["id"] for i in range(len(rows)) if i not in matched_r]
+    return objects, offsets, missed, false
 
-    result: dict = {"objects": sorted(objects, key=lambda o: o["truth"]), "missed": missed, "false_objects": false,
-                    "unclassified_objects": unclassified, **georef}  # fmt: skip
-    cloud_path = sitedir / "truth" / "cloud.ply"
-    labelled = workdir / "labelled.ply"
-    if cloud_path.is_file() and labelled.is_file():
-        from scipy.spatial import cKDTree
 
-        true_cloud, run_cloud = read_ply(cloud_path), read_ply(labelled)
-        pts = _to_site(run_cloud.xyz, run_cloud.geo, site_geo, str(labelled))
-        # The run sits a GPS error away from the truth, in position and in scale: a 1 % scale error
-        # puts the points at the edge of a 30 m site 15 cm off, past the pairing distance. The
-        # similarity of the camera centres takes both out; the objects' offset only the shift.
-        shift = np.zeros(3)
-        if sim is not None:
-            aligned, alignment = sim.apply(pts), "camera similarity"
-            shift = sim.apply(pts.mean(axis=0)) - pts.mean(axis=0)
-        else:
-            if offsets:
-                shift[:2] = np.median(np.array(offsets), axis=0)
-            aligned, alignment = pts + shift, "object offsets"
-        dist, index = cKDTree(true_cloud.xyz).query(aligned, k=1, workers=-1)
-        near = dist < 0.1
-        ids = [c.id for c in classes.classes]
-        confusion = np.zeros((len(ids), len(ids)), dtype=np.int64)
-        t_cls = np.asarray(true_cloud.points["class"])[index[near]]
-        r_cls = np.asarray(run_cloud.points["class"])[near]
-        np.add.at(confusion, (np.searchsorted(ids, t_cls), np.searchsorted(ids, r_cls)), 1)
-        names = [classes[i].name for i in ids]
-        result["label_confusion"] = {"classes": names, "rows_truth_cols_run": confusion.tolist()}
-        result["label_accuracy"] = float(np.trace(confusion) / max(confusion.sum(), 1))
-        # Most points are ground, so the accuracy says little about the debris: IoU per class does.
-        union = confusion.sum(axis=0) + confusion.sum(axis=1) - np.diag(confusion)
-        iou = np.where(union > 0, np.diag(confusion) / np.maximum(union, 1), np.nan)
-        result["label_iou"] = {n: (None if np.isnan(v) else float(v)) for n, v in zip(names, iou, strict=True)}
-        debris_iou = [v for c, v in zip(classes.classes, iou, strict=True) if c.id != 0 and not np.isnan(v)]
-        result["debris_label_iou_mean"] = float(np.mean(debris_iou)) if debris_iou else None
-        result["points_compared"] = int(near.sum())
-        result["points_compared_share"] = float(near.mean()) if len(near) else 0.0
-        result["label_alignment"] = alignment
-        result["plan_offset_m"] = float(np.hypot(*shift[:2]))
-    if run_path.name == "risk.ply":
-        ranking = _ranking(objects, rows, truth, classes, measured.meta)
-        if ranking is not None:
-            result["ranking"] = ranking
-    errors = [abs(o["volume_error"]) for o in objects]
-    result["summary"] = {"matched": len(objects), "missed": len(missed), "false": len(false),
-                         "unclassified": len(unclassified),
-                         "median_abs_volume_error": float(np.median(errors)) if errors else None,
-                         "stated_error": stated_error_coverage(objects)}  # fmt: skip
-    with atomic_write(workdir / "evaluation.json", "w") as handle:
-        json.dump(result, handle, indent=2)
+def _label_comparison(cloud_path: Path, labelled: Path, site_geo: GeoOrigin, sim: object | None,
+                      offsets: list[np.ndarray], classes: ClassTable) -> dict:  # fmt: skip
+    """The run's 3D labels against the true cloud's, point by point (nearest true point within 10 cm):
+    confusion, accuracy and IoU per class, once the run is aligned on the truth."""
+    from scipy.spatial import cKDTree
+
+    result: dict = {}
+    true_cloud, run_cloud = read_ply(cloud_path), read_ply(labelled)
+    pts = _to_site(run_cloud.xyz, run_cloud.geo, site_geo, str(labelled))
+    # The run sits a GPS error away from the truth, in position and in scale: a 1 % scale error
+    # puts the points at the edge of a 30 m site 15 cm off, past the pairing distance. The
+    # similarity of the camera centres takes both out; the objects' offset only the shift.
+    shift = np.zeros(3)
+    if sim is not None:
+        aligned, alignment = sim.apply(pts), "camera similarity"
+        shift = sim.apply(pts.mean(axis=0)) - pts.mean(axis=0)
+    else:
+        if offsets:
+            shift[:2] = np.median(np.array(offsets), axis=0)
+        aligned, alignment = pts + shift, "object offsets"
+    dist, index = cKDTree(true_cloud.xyz).query(aligned, k=1, workers=-1)
+    near = dist < 0.1
+    ids = [c.id for c in classes.classes]
+    confusion = np.zeros((len(ids), len(ids)), dtype=np.int64)
+    t_cls = np.asarray(true_cloud.points["class"])[index[near]]
+    r_cls = np.asarray(run_cloud.points["class"])[near]
+    np.add.at(confusion, (np.searchsorted(ids, t_cls), np.searchsorted(ids, r_cls)), 1)
+    names = [classes[i].name for i in ids]
+    result["label_confusion"] = {"classes": names, "rows_truth_cols_run": confusion.tolist()}
+    result["label_accuracy"] = float(np.trace(confusion) / max(confusion.sum(), 1))
+    # Most points are ground, so the accuracy says little about the debris: IoU per class does.
+    union = confusion.sum(axis=0) + confusion.sum(axis=1) - np.diag(confusion)
+    iou = np.where(union > 0, np.diag(confusion) / np.maximum(union, 1), np.nan)
+    result["label_iou"] = {n: (None if np.isnan(v) else float(v)) for n, v in zip(names, iou, strict=True)}
+    debris_iou = [v for c, v in zip(classes.classes, iou, strict=True) if c.id != 0 and not np.isnan(v)]
+    result["debris_label_iou_mean"] = float(np.mean(debris_iou)) if debris_iou else None
+    result["points_compared"] = int(near.sum())
+    result["points_compared_share"] = float(near.mean()) if len(near) else 0.0
+    result["label_alignment"] = alignment
+    result["plan_offset_m"] = float(np.hypot(*shift[:2]))
     return result
+
+def summary_lines(result: dict) -> list[str]:
+    """evaluate's console table: each matched object's volume against its truth, then the summary."""
+    lines = [f"{'truth':<20} {'class':<16} {'true m3':>8} {'run m3':>8} {'error':>7}"]
+    for o in result["objects"]:
+        lines.append(f"{o['truth']:<20} {o['class']:<16} {o['true_volume_m3']:>8.3f} {o['volume_m3']:>8.3f} "
+                     f"{100 * o['volume_error']:>+6.1f}%")  # fmt: skip
+    s = result["summary"]
+    lines.append(f"matched {s['matched']}, missed {s['missed']}, false {s['false']}, unclassified "
+                 f"{s.get('unclassified', 0)}; scale error "
+                 f"{100 * result.get('scale_error', float('nan')):+.2f} %; 3D label accuracy "
+                 f"{100 * result.get('label_accuracy', float('nan')):.1f} %, debris mean IoU "
+                 f"{_or_nan(result.get('debris_label_iou_mean')):.2f}")  # fmt: skip
+    if stated := s.get("stated_error"):
+        lines.append(f"stated errors: {100 * stated['within_1_sigma']:.0f} % of the {stated['objects']} objects of "
+                     f"{stated['min_volume_m3']} m3 or more within one sigma, {100 * stated['within_2_sigma']:.0f} % "
+                     "within two (68 and 95 if honest)")  # fmt: skip
+    return lines
+
+
+def _or_nan(value: float | None) -> float:
+    return float("nan") if value is None else value
