@@ -25,8 +25,9 @@ from ..io.debris_table import is_unclassified, read_table, read_table_for
 from ..io.plyio import GeoOrigin, read_ply
 from ..io.tables import ClassTable, load_categories, load_classes
 from ..pipeline.runwatch import renders_missing
-from ..stages.measure import may_extend_beyond_cloud
-from ..stages.risk import urgency
+from ..pipeline.workdir import WorkDir
+from .measure_ground import may_extend_beyond_cloud
+from .risk import urgency
 
 STYLE = """
 body { font-family: Helvetica, Arial, sans-serif; color: #222; margin: 2em auto; max-width: 60em; line-height: 1.4; }
@@ -108,13 +109,13 @@ def _category_plot(rows: list[dict], classes: ClassTable, keys: list[str]) -> st
     return uri
 
 
-def _labels_text(workdir: Path, run_info: dict, classes: ClassTable) -> str:
+def _labels_text(work: WorkDir, run_info: dict, classes: ClassTable) -> str:
     """What labelled the photos, and how well it does on held-out synthetic sites by its own account."""
     labels = str(run_info.get("labels", ""))
     if labels == "truth":
         return ("Labels: the synthetic site's true masks, not the network (a validation run: what the geometry "
                 "alone achieves).")  # fmt: skip
-    summary_path = workdir / "masks" / "segment.json"
+    summary_path = work.segment_record
     summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
     accuracy = summary.get("model_accuracy")
     known = summary.get("model_version") or labels.removeprefix("network ")
@@ -140,20 +141,20 @@ def _outline_text(meta: dict) -> str:
             "held-out survey sites)")
 
 
-def _georef_warnings(workdir: Path) -> list[str]:
+def _georef_warnings(work: WorkDir) -> list[str]:
     """The reconstruction's word that its GPS georeference cannot be trusted, for the report's warnings."""
     from ..geo.georef_fit import untrusted_warning
 
-    path = workdir / "reconstruction.json"
+    path = work.reconstruction
     reason = (json.loads(path.read_text()).get("georef") or {}).get("untrusted_reason") if path.is_file() else None
     return [untrusted_warning(str(reason))] if reason else []
 
 
-def _survey_items(workdir: Path, meta: dict) -> list[str]:
+def _survey_items(work: WorkDir, meta: dict) -> list[str]:
     """How good the survey behind the twin is: photos used, ground sample, placement and scale, and the
     ground each network pixel covered against what its volume calibration assumed. Plain-language <li>s."""
     items = []
-    recon_path = workdir / "reconstruction.json"
+    recon_path = work.reconstruction
     recon = json.loads(recon_path.read_text()) if recon_path.is_file() else {}
     georef = recon.get("georef") or {}
     registered, rejected = recon.get("registered") or [], recon.get("rejected") or {}
@@ -212,7 +213,7 @@ def _survey_items(workdir: Path, meta: dict) -> list[str]:
                      f"{300 * sigma:.1f} % that moves them all together"
                      f"{' (part of each object&rsquo;s &plusmn;)' if included else ''}; it does not change the order "
                      "of the list.")  # fmt: skip
-    segment_path = workdir / "masks" / "segment.json"
+    segment_path = work.segment_record
     segment = json.loads(segment_path.read_text()) if segment_path.is_file() else {}
     long_side, calibrated = segment.get("network_long_side"), segment.get("calibrated_network_pixel_m")
     if sample and long_side:
@@ -244,8 +245,8 @@ def _unclassified_section(rows: list[dict], classes: ClassTable, geo: GeoOrigin 
              f"<p>{len(rows)} object(s) were labelled as debris, but their size is not that of the class, or most "
              "photos that see them do not agree on it. They are most likely something else (a curb, a vehicle, "
              "a precast box, a patch of dirt). Look at them on site if one could still be loose material."
-             + (f" The largest {UNCLASSIFIED_LISTED} are listed; all are in debris.csv." if len(rows) > len(largest)
-                else "") + "</p>",
+             + (f" The largest {UNCLASSIFIED_LISTED} are listed; all are in {WorkDir.DEBRIS_TABLE}."
+                if len(rows) > len(largest) else "") + "</p>",
              "<table><thead><tr><th>id</th><th class='l'>labelled as</th><th class='l'>where (local m)</th>"
              "<th class='l'>lat, lon</th><th>footprint m&sup2;</th><th>height m</th><th class='l'>why not ranked</th>"
              "</tr></thead><tbody>"]  # fmt: skip
@@ -266,24 +267,23 @@ def _unclassified_section(rows: list[dict], classes: ClassTable, geo: GeoOrigin 
 def write_report(workdir: str | os.PathLike[str], out: str | os.PathLike[str] | None = None,
                  classes: ClassTable | None = None) -> Path:  # fmt: skip
     """Write WORKDIR/report.html (or `out`) from a work dir that has been through measure and risk."""
-    workdir = Path(workdir)
-    out = Path(out) if out is not None else workdir / "report.html"
+    work = WorkDir(workdir)
+    out = Path(out) if out is not None else work.report
     classes = classes or load_classes()
     categories = load_categories()
-    risk_path = workdir / "risk.ply"
     meta: dict = {}
     geo = None
-    if risk_path.is_file():
-        risk = read_ply(risk_path)
+    if work.risk.is_file():
+        risk = read_ply(work.risk)
         meta, geo = risk.meta, risk.geo
-    all_rows = read_table_for(workdir / "debris.csv", meta, risk_path) if meta else read_table(workdir / "debris.csv")
-    # Objects that fit no class are listed apart and never ranked (core/plausibility.py).
+    all_rows = read_table_for(work.debris_table, meta, work.risk) if meta else read_table(work.debris_table)
+    # Objects that fit no class are listed apart and never ranked (stages/plausibility.py).
     unclassified = [r for r in all_rows if is_unclassified(r)]
     rows = [r for r in all_rows if not is_unclassified(r)]
     keys = [f"ke_cat{c.number}_J" for c in categories if all_rows and f"ke_cat{c.number}_J" in all_rows[0]]
     if all_rows and not keys:
-        raise InputError(f"{workdir / 'debris.csv'}: no per-category energies (run `debris-twin risk` first)")
-    run_info = json.loads((workdir / "run.json").read_text()) if (workdir / "run.json").is_file() else {}
+        raise InputError(f"{work.debris_table}: no per-category energies (run `debris-twin risk` first)")
+    run_info = json.loads(work.run_record.read_text()) if work.run_record.is_file() else {}
     design = keys[len(keys) // 2] if keys else None  # category 3: the first "major hurricane"
 
     ranked = sorted(rows, key=lambda r: urgency(r["flies_from_cat"], r[design] if design else 0.0))
@@ -292,6 +292,22 @@ def write_report(workdir: str | os.PathLike[str], out: str | os.PathLike[str] | 
                if may_extend_beyond_cloud(float(o.get("unsurveyed_share", 0.0)))}  # fmt: skip
     parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>Wind-borne debris report</title>"
              f"<style>{STYLE}</style></head><body>"]  # fmt: skip
+    parts += _summary_parts(work, rows, unclassified, ranked, meta, classes)
+    parts += _ranked_parts(rows, ranked, partial, keys, classes, geo)
+    if unclassified:
+        parts.append(_unclassified_section(unclassified, classes, geo))
+    parts += _totals_parts(rows, keys, classes)
+    parts += _heatmap_parts(work)
+    parts += _closing_parts(work, rows, meta, run_info, geo, classes)
+    with atomic_write(out, "w") as handle:
+        handle.write("\n".join(parts))
+    return out
+
+
+def _summary_parts(work: WorkDir, rows: list[dict], unclassified: list[dict], ranked: list[dict], meta: dict,
+                   classes: ClassTable) -> list[str]:  # fmt: skip
+    """The page's head: what was found, the first thing to secure, and the site overview (or why there is none)."""
+    parts = []
     total_mass = sum(r["mass_kg"] for r in rows)
     parts.append("<h1>Wind-borne debris on the jobsite</h1>")
     not_ranked = f" ({len(unclassified)} more fit no debris class: listed apart)" if unclassified else ""
@@ -306,9 +322,9 @@ def write_report(workdir: str | os.PathLike[str], out: str | os.PathLike[str] | 
             f"{first['mass_kg']:,.0f} kg, airborne from category {int(first['flies_from_cat']) or '5+'} "
             f"({float(first['u_flight_mps']):.0f} m/s).</div>"
         )
-    overview = next((p for p in (workdir / "renders" / "oblique_class.png", workdir / "renders" / "top_class.png")
+    overview = next((p for p in (work.renders / "oblique_class.png", work.renders / "top_class.png")
                      if p.is_file()), None)  # fmt: skip
-    if missing := renders_missing(workdir):
+    if missing := renders_missing(work.root):
         # Renders left from an earlier run show an earlier cloud: none rather than the wrong one.
         overview = None
         parts.append(f"<div class='box'><b>The site renders are missing:</b> {html.escape(missing)}. The list, "
@@ -316,8 +332,13 @@ def write_report(workdir: str | os.PathLike[str], out: str | os.PathLike[str] | 
     if overview is not None:
         parts.append(f"<figure><img src='{_embed_png(overview)}' alt='site overview'>"
                      "<figcaption>The site, debris coloured by class.</figcaption></figure>")  # fmt: skip
+    return parts
 
-    parts.append("<h2 class='first'>What to secure or remove, in order</h2>")
+
+def _ranked_parts(rows: list[dict], ranked: list[dict], partial: set, keys: list[str], classes: ClassTable,
+                  geo: GeoOrigin | None) -> list[str]:  # fmt: skip
+    """The action list: every ranked object, the weakest storm that moves it first."""
+    parts = ["<h2 class='first'>What to secure or remove, in order</h2>"]
     if not rows:
         # A clean survey is a result too, but not a clearance: say what it can and cannot vouch for.
         parts.append("<div class='box'><b>No loose debris of the classes this tool knows (plywood, metal girders, "
@@ -347,11 +368,13 @@ def write_report(workdir: str | os.PathLike[str], out: str | os.PathLike[str] | 
             + "".join(f"<td>{_energy_text(float(r[k]))}</td>" for k in keys) + "</tr>"
         )
     parts.append("</tbody></table>")
-    if unclassified:
-        parts.append(_unclassified_section(unclassified, classes, geo))
+    return parts
 
-    parts.append("<h2>Totals per class</h2><table><tr><th class='l'>class</th><th>objects</th><th>volume m&sup3;</th>"
-                 "<th>mass kg</th></tr>")  # fmt: skip
+
+def _totals_parts(rows: list[dict], keys: list[str], classes: ClassTable) -> list[str]:
+    """Objects, volume and mass per class, and the energy per category as a bar plot."""
+    parts = ["<h2>Totals per class</h2><table><tr><th class='l'>class</th><th>objects</th><th>volume m&sup3;</th>"
+             "<th>mass kg</th></tr>"]  # fmt: skip
     for debris in classes.debris:
         of = [r for r in rows if r["class"] == debris.name]
         if of:
@@ -361,42 +384,52 @@ def write_report(workdir: str | os.PathLike[str], out: str | os.PathLike[str] | 
     parts.append("</table>")
     if rows and keys:
         parts.append(f"<figure><img src='{_category_plot(rows, classes, keys)}' alt='energy by category'></figure>")
+    return parts
 
-    heatmaps = sorted(workdir.glob("heatmap_cat*.png"))
-    if heatmaps:
-        parts.append("<h2>Heatmaps per hurricane category</h2><p>Kinetic energy each location's debris "
-                     "would carry if wind-borne, on one logarithmic scale for all categories.</p>")
-        parts.append("<div class='grid'>")
-        for path in heatmaps:
-            parts.append(f"<figure><img src='{_embed_png(path)}' alt='{path.stem}'><figcaption>{path.stem}"
-                         "</figcaption></figure>")  # fmt: skip
-        parts.append("</div>")
 
-    parts.append("<h2>Method and limits</h2><ul>"
-                 "<li>Volume: the 2.5D envelope over the registered ground (V = GS&sup2; &times; sum of heights), "
-                 f"grid {meta.get('grid_size_m', 0.05)} m; &plusmn; is one standard deviation from where the outline "
-                 f"is{_outline_text(meta)}, the ground fit, surface noise, the share of cells the cameras did not "
-                 f"see{' and the scale' if meta.get('scale_sigma') is not None else ''}.</li>"
-                 "<li>Mass: bulk density per envelope volume from the class table; a stack or bundle counts whole.</li>"
-                 "<li>Energy (paper model): KE = &frac12; m U&sup2; at the category's lower-bound 1-minute wind; it "
-                 "is an upper bound: it assumes the whole object flies at the full wind speed. The flight model "
-                 "(debris-twin risk --model flight) counts one sheet or pipe at its missile speed, only once it "
-                 "can lift.</li>"
-                 f"<li>{_labels_text(workdir, run_info, classes)}</li>"
-                 "<li>What the camera could not see is not in the twin: debris under other objects, inside "
-                 "buildings or under trees is missed. Objects of one class that touch are counted as one.</li>"
-                 "<li>Flight speeds assume nothing holds the object but its weight; ties and ballast raise them.</li>"
-                 "</ul>")  # fmt: skip
-    cautions = [str(w) for w in meta.get("warnings") or []] + _georef_warnings(workdir)
+def _heatmap_parts(work: WorkDir) -> list[str]:
+    """The heatmap of each category risk drew (not the one of a single wind speed)."""
+    heatmaps = [p for p in work.heatmaps() if p != work.heatmap_ke]
+    if not heatmaps:
+        return []
+    parts = ["<h2>Heatmaps per hurricane category</h2><p>Kinetic energy each location's debris "
+             "would carry if wind-borne, on one logarithmic scale for all categories.</p>"]
+    parts.append("<div class='grid'>")
+    for path in heatmaps:
+        parts.append(f"<figure><img src='{_embed_png(path)}' alt='{path.stem}'><figcaption>{path.stem}"
+                     "</figcaption></figure>")  # fmt: skip
+    parts.append("</div>")
+    return parts
+
+
+def _closing_parts(work: WorkDir, rows: list[dict], meta: dict, run_info: dict, geo: GeoOrigin | None,
+                   classes: ClassTable) -> list[str]:  # fmt: skip
+    """Method and limits, the measurement's warnings, how good the survey is, and the run's provenance."""
+    parts = ["<h2>Method and limits</h2><ul>"
+             "<li>Volume: the 2.5D envelope over the registered ground (V = GS&sup2; &times; sum of heights), "
+             f"grid {meta.get('grid_size_m', 0.05)} m; &plusmn; is one standard deviation from where the outline "
+             f"is{_outline_text(meta)}, the ground fit, surface noise, the share of cells the cameras did not "
+             f"see{' and the scale' if meta.get('scale_sigma') is not None else ''}.</li>"
+             "<li>Mass: bulk density per envelope volume from the class table; a stack or bundle counts whole.</li>"
+             "<li>Energy (paper model): KE = &frac12; m U&sup2; at the category's lower-bound 1-minute wind; it "
+             "is an upper bound: it assumes the whole object flies at the full wind speed. The flight model "
+             "(debris-twin risk --model flight) counts one sheet or pipe at its missile speed, only once it "
+             "can lift.</li>"
+             f"<li>{_labels_text(work, run_info, classes)}</li>"
+             "<li>What the camera could not see is not in the twin: debris under other objects, inside "
+             "buildings or under trees is missed. Objects of one class that touch are counted as one.</li>"
+             "<li>Flight speeds assume nothing holds the object but its weight; ties and ballast raise them.</li>"
+             "</ul>"]  # fmt: skip
+    cautions = [str(w) for w in meta.get("warnings") or []] + _georef_warnings(work)
     if cautions:
         parts.append("<h2 class='flow'>Warnings from the measurement</h2><ul>"
                      + "".join(f"<li>{html.escape(w)}</li>" for w in cautions) + "</ul>")  # fmt: skip
-    survey = _survey_items(workdir, meta)
+    survey = _survey_items(work, meta)
     if survey:
         parts.append("<h2 class='flow'>How good the survey is</h2><ul>"
                      + "".join(f"<li>{item}</li>" for item in survey) + "</ul>")  # fmt: skip
     parts.append("<h2 class='flow'>Provenance</h2><table>")
-    provenance = {"work dir": str(workdir), "ground slope (deg)": meta.get("ground_slope_deg"), "objects": len(rows)}
+    provenance = {"work dir": str(work.root), "ground slope (deg)": meta.get("ground_slope_deg"), "objects": len(rows)}
     provenance.update({k: v for k, v in run_info.items() if not isinstance(v, (dict, list))})
     if geo is not None:
         provenance["geographic origin"] = geo.to_json()
@@ -405,6 +438,4 @@ def write_report(workdir: str | os.PathLike[str], out: str | os.PathLike[str] | 
             parts.append(f"<tr><td class='l'>{html.escape(str(key))}</td>"
                          f"<td class='l'>{html.escape(str(value))}</td></tr>")  # fmt: skip
     parts.append("</table></body></html>")
-    with atomic_write(out, "w") as handle:
-        handle.write("\n".join(parts))
-    return out
+    return parts
