@@ -25,7 +25,7 @@ MEASURE_COLUMNS = (
 )  # fmt: skip
 _NUMBERS = MEASURE_COLUMNS[3:11]
 _NON_NEGATIVE = ("footprint_m2", "height_m", "volume_m3", "volume_err_m3", "mass_kg")
-# An object that fits no class (core/plausibility.py): its class column says so, its mass and energies
+# An object that fits no class (stages/plausibility.py): its class column says so, its mass and energies
 # are left empty (no density to give it), and `labelled_as` keeps the class its labels had.
 UNCLASSIFIED = "unclassified"
 MEASURE_DIGEST = "table_digest"  # cloud metadata keys

@@ -141,13 +141,13 @@ class DebrisObject:
     length_m: float  # longest plan dimension (for the flight model of rods)
     width_m: float
     unsurveyed_share: float = 0.0  # of the ground within UNSURVEYED_RING_M that the cloud does not reach
-    # core/plausibility.py: "" when the object fits its class and the photos agree on it, else why not
+    # stages/plausibility.py: "" when the object fits its class and the photos agree on it, else why not
     unclassified_reason: str = ""
     mean_confidence: float | None = None  # of its points' labels (None: the cloud has no confidence)
     mean_views: float | None = None  # photos that see each of its points, on average
     top_roughness_m: float | None = None  # spread of its top about a plane, inside its outline
     top_height_m: float | None = None  # TOP_HEIGHT_PERCENTILE of its cells' heights
-    volume_method: str = "grid"  # or a rod's section fit: "cylinder", "rectangle", "outline" (core/rods.py)
+    volume_method: str = "grid"  # or a rod's section fit: "cylinder", "rectangle", "outline" (stages/rods.py)
 
     @property
     def is_unclassified(self) -> bool:
@@ -275,7 +275,7 @@ def _measure_component(
         "unsurveyed_share": open_share,
         "top_roughness": _top_roughness(footprint, measured, fr, fc, top[footprint] - base, gs),
         "method": "grid",
-        "base_xyz": np.column_stack([fx, fy, base]),  # for a rod's section fit (core/rods.py)
+        "base_xyz": np.column_stack([fx, fy, base]),  # for a rod's section fit (stages/rods.py)
         "base_sigma": s_base,
     }
 
@@ -436,7 +436,7 @@ def _measure_class(site: _Site, debris: DebrisClass, q: np.ndarray, cls: np.ndar
 
 def check_plausibility(result: MeasureResult, cloud: PointCloud, classes: ClassTable) -> None:
     """Mark each object that is not physically of its class, or that the photos did not agree on, as
-    unclassified (core/plausibility.py), with the reason."""
+    unclassified (stages/plausibility.py), with the reason."""
     has_votes = cloud.has("confidence") and cloud.has("n_views")
     confidence, views = per_object_evidence(
         result.instance, np.asarray(cloud.points["confidence"]) if has_votes else None,

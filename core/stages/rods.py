@@ -19,7 +19,7 @@ For each rod object, in the ground-registered frame (heights over the object's l
      iterated with 3-sigma rejection. When its centre is over the base by less than its radius plus
      three sigmas of that difference (or two noise sigmas), the pipe rests on the ground and the circle
      is refitted with its centre at its radius. The radius is corrected for a geometric fit's noise bias,
-     sigma^2 / (2 r). Envelope (core/synthetic.py): L (2 r h_c + pi/2 r^2), (2 + pi/2) r^2 L resting.
+     sigma^2 / (2 r). Envelope (synth/synthetic.py): L (2 r h_c + pi/2 r^2), (2 + pi/2) r^2 L resting.
    - `rectangle` (girders: an I-beam on a flange, or a rectangular section): the top is the flange,
      the re-centred median of the highest points; the width is sqrt(12) standard deviations across of
      the points within the noise band of it, less the noise's variance (they lie evenly across the
