@@ -28,7 +28,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..io.atomic import atomic_write
-from ..io.images import list_images  # the one listing of a survey's photos; run imports it from here
+from ..io.images import list_images  # the one listing of a survey's photos (also importable from here)
 from ..io.tables import ClassTable
 from ..pipeline.workdir import WorkDir
 
