@@ -132,7 +132,7 @@ def evaluate(workdir: str | os.PathLike[str], sitedir: str | os.PathLike[str], c
     sim, georef = _camera_similarity(work, sitedir, measured.geo, site_geo)
     if sim is not None and len(rows):
         run_site = sim.apply(run_site)
-    objects, offsets, missed, false = _match_objects(true_objects, rows, run_site, match_m)
+    objects, offsets, missed, false = _match_objects(true_objects, rows, run_site, match_m, sim)
 
     result: dict = {"objects": sorted(objects, key=lambda o: o["truth"]), "missed": missed, "false_objects": false,
                     "unclassified_objects": unclassified, **georef}  # fmt: skip
@@ -186,10 +186,11 @@ def _camera_similarity(work: WorkDir, sitedir: Path, run_geo: GeoOrigin | None,
                  "camera_offset_m": float(np.median(np.linalg.norm(src - dst, axis=1)))}  # fmt: skip
 
 
-def _match_objects(true_objects: list[dict], rows: list[dict], run_site: np.ndarray,
-                   match_m: float) -> tuple[list[dict], list[np.ndarray], list[str], list[int]]:  # fmt: skip
+def _match_objects(true_objects: list[dict], rows: list[dict], run_site: np.ndarray, match_m: float,
+                   sim: object | None) -> tuple[list[dict], list[np.ndarray], list[str], list[int]]:  # fmt: skip
     """Objects paired by class and plan distance, nearest first, within `match_m`: the pairs, their plan
-    offsets (truth minus run), the true objects missed and the run's false ones."""
+    offsets (truth minus run), the true objects missed and the run's false ones. With the camera similarity
+    `sim`, each pair's volume error also at the true scale."""
     pairs = []
     for ti, obj in enumerate(true_objects):
         for ri, row in enumerate(rows):
@@ -211,6 +212,9 @@ def _match_objects(true_objects: list[dict], rows: list[dict], run_site: np.ndar
             "true_volume_m3": true_v, "volume_m3": row["volume_m3"], "volume_error": row["volume_m3"] / true_v - 1,
             "volume_err_m3": row["volume_err_m3"],
         })  # fmt: skip
+        if sim is not None:
+            # The measuring's own error: the volume had the georeference's scale been right.
+            objects[-1]["volume_error_true_scale"] = row["volume_m3"] * sim.scale**3 / true_v - 1
     missed = [true_objects[i]["name"] for i in range(len(true_objects)) if i not in matched_t]
     false = [rows[i]["id"] for i in range(len(rows)) if i not in matched_r]
     return objects, offsets, missed, false
