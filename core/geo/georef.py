@@ -22,9 +22,12 @@ are needed:
     576700.12 5188150.40 158.20 812.5 431.0 DJI_0020.JPG gcp1
     # geo_x geo_y geo_z im_x im_y image_name [gcp_name]
 
-The CRS line is `EPSG:4326` (geo_x = longitude, geo_y = latitude, degrees; z = ellipsoidal height),
-`EPSG:326zz` / `EPSG:327zz` or `WGS84 UTM 15N` (easting, northing, height in metres), or the PROJ
-string `+proj=utm +zone=15 [+south] +datum=WGS84`. Pixel coordinates have (0, 0) at the top-left
+The CRS line is anything geo/crs.py reads: an EPSG code (`EPSG:4326`: geo_x = longitude, geo_y =
+latitude, degrees; `EPSG:32615`, `EPSG:6346` NAD83(2011) / UTM 17N, `EPSG:2236` Florida East in US
+survey feet), a compound CRS (`EPSG:6346+5703`, with NAVD88 heights), `WGS84 UTM 15N`, a PROJ string
+(`+proj=utm +zone=15 +ellps=GRS80`) or WKT. Projected coordinates are in the CRS's own unit and heights
+in its vertical unit (the horizontal one for a projected CRS without a vertical part: feet in Florida
+East): both are read into metres. Pixel coordinates have (0, 0) at the top-left
 corner of the image (the centre of the first pixel is (0.5, 0.5)), in the original image's pixels.
 Heights are used as given: EXIF GPS altitude is above sea level, so a few tens of metres of geoid
 separation shift the whole site vertically, which does not change any volume or distance.
@@ -33,14 +36,17 @@ separation shift the whole site vertically, which does not change any volume or 
 from __future__ import annotations
 
 import os
-import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..errors import InputError
 from ..io.plyio import GeoOrigin
+
+if TYPE_CHECKING:
+    import pyproj
 
 WGS84_A = 6378137.0
 WGS84_F = 1.0 / 298.257223563
@@ -154,43 +160,89 @@ def geodetic_from_utm(
 
 @dataclass(frozen=True)
 class Crs:
-    """WGS84 geographic (epsg 4326) or WGS84 UTM."""
+    """The CRS of a sidecar file (any that geo/crs.py reads), with what the readers need of it.
 
-    epsg: int
+    `epsg`: the code of its horizontal part where it has one (6346 of EPSG:6346+5703), else None;
+    `definition`: text geo/crs.parse_crs reads back into the same CRS. Crs(32615) still means
+    EPSG:32615.
+    """
+
+    epsg: int | None
+    definition: str = ""
+    _crs: pyproj.CRS | None = field(default=None, compare=False, repr=False)
+
+    @property
+    def pyproj_crs(self) -> pyproj.CRS:
+        if self._crs is not None:
+            return self._crs
+        from .crs import parse_crs as parse
+
+        return parse(self.definition or f"EPSG:{self.epsg}", "CRS")
 
     @property
     def utm(self) -> tuple[int, bool] | None:
-        return utm_zone_of_epsg(self.epsg)
+        """(zone, south) where the horizontal part is WGS 84 / UTM, else None."""
+        from .crs import wgs84_utm_zone
+
+        return wgs84_utm_zone(self.pyproj_crs)
 
     def geodetic(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(lat, lon) of coordinates in this CRS (x = lon or easting, y = lat or northing)."""
-        if self.epsg == 4326:
-            return np.asarray(y, np.float64), np.asarray(x, np.float64)
-        zone, south = self.utm  # type: ignore[misc]
-        return geodetic_from_utm(x, y, zone, south)
+        """WGS84 (lat, lon) of coordinates in this CRS (x = lon or easting, y = lat or northing, in the
+        CRS's units); NaN where PROJ cannot convert a point."""
+        from .crs import to_lonlat
+
+        lon, lat = to_lonlat(self.pyproj_crs, x, y)
+        return lat, lon
+
+    def geodetic_height(self, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """WGS84 (lat, lon) and the heights in metres (as given otherwise: no geoid) of coordinates in
+        this CRS, heights in its vertical unit."""
+        from .crs import to_lonlat
+
+        lon, lat, h = to_lonlat(self.pyproj_crs, x, y, z)
+        return lat, lon, h
+
+
+_CRS_FORMS = ("EPSG:4326, EPSG:32617, EPSG:6346, EPSG:2236, EPSG:6346+5703, 'WGS84 UTM 17N', a PROJ string "
+              "or WKT")  # fmt: skip
 
 
 def parse_crs(text: str, where: str) -> Crs:
-    """The CRS line of an OpenDroneMap sidecar file."""
-    s = text.strip()
-    m = re.fullmatch(r"(?i)epsg:(\d+)", s)
-    if m:
-        epsg = int(m.group(1))
-        if epsg == 4326 or utm_zone_of_epsg(epsg):
-            return Crs(epsg)
-        raise InputError(f"{where}: CRS EPSG:{epsg} is not supported (use EPSG:4326 or a WGS84 UTM zone, 326zz/327zz)")
-    m = re.fullmatch(r"(?i)wgs\s*84\s+utm\s+(\d{1,2})\s*([ns])", s)
-    if m and 1 <= int(m.group(1)) <= 60:
-        return Crs((32700 if m.group(2).lower() == "s" else 32600) + int(m.group(1)))
-    if s.startswith("+proj"):
-        words = {w.split("=")[0]: (w.split("=", 1)[1] if "=" in w else "") for w in s.split()}
-        if words.get("+proj") == "utm" and words.get("+zone", "").isdigit() and words.get("+datum", "WGS84") == "WGS84":
-            return Crs((32700 if "+south" in words else 32600) + int(words["+zone"]))
-        if words.get("+proj") in ("longlat", "latlong") and words.get("+datum", "WGS84") == "WGS84":
-            return Crs(4326)
-    raise InputError(
-        f"{where}: first line must name the CRS (EPSG:4326, EPSG:326zz, 'WGS84 UTM 15N' or +proj=utm ...), got {s!r}"
-    )
+    """The CRS line of an OpenDroneMap sidecar file, through geo/crs.py (pyproj, imported now)."""
+    from . import crs as C
+
+    try:
+        pcrs = C.parse_crs(text, where)
+    except InputError as exc:
+        detail = str(exc).removeprefix(f"{where}: ")
+        raise InputError(f"{where}: first line must name the CRS ({_CRS_FORMS}): {detail}") from None
+    h_code = equivalent_epsg(C.horizontal_crs(pcrs))
+    code = equivalent_epsg(pcrs)
+    if code is not None and not pcrs.is_compound:
+        definition = f"EPSG:{code}"
+    else:
+        definition = pcrs.to_wkt("WKT2_2019", pretty=False)
+    return Crs(h_code, definition, pcrs)
+
+
+def equivalent_epsg(crs: pyproj.CRS) -> int | None:
+    """The EPSG code of a CRS, also of one given without it ("+proj=utm +zone=15 +datum=WGS84" is
+    EPSG:32615): the first EPSG CRS that PROJ finds like it and that is the same CRS in every parameter
+    (datum, ellipsoid, projection, units; axis order aside). "+proj=utm +zone=17 +ellps=GRS80" has
+    none: NAD83 / UTM 17N is on GRS80 too, but names a datum the string does not."""
+    from .crs import epsg_code
+
+    exact = epsg_code(crs)
+    if exact is not None:
+        return exact
+    import pyproj as _pyproj
+
+    for match in crs.list_authority(min_confidence=70):
+        if match.auth_name == "EPSG" and match.code.isdigit():
+            candidate = _pyproj.CRS.from_epsg(int(match.code))
+            if candidate.equals(crs, ignore_axis_order=True):
+                return int(match.code)
+    return None
 
 
 @dataclass(frozen=True)
@@ -236,13 +288,21 @@ def read_geo_txt(path: str | os.PathLike[str]) -> dict[str, GeoPosition]:
         zs.append(z)
     if not names:
         raise InputError(f"{path}: no image positions after the CRS line")
-    lat, lon = crs.geodetic(np.array(xs), np.array(ys))
-    if np.any(np.abs(lat) > 90) or np.any(np.abs(lon) > 180):
-        raise InputError(f"{path}: latitude/longitude out of range (is the CRS line right? x is the longitude)")
+    lat, lon, h = crs.geodetic_height(np.array(xs), np.array(ys), np.array(zs))
+    _check_converted(path, names, lat, lon)
     return {
         n: GeoPosition(float(a), float(o), None if np.isnan(z) else float(z))
-        for n, a, o, z in zip(names, lat, lon, zs, strict=True)
+        for n, a, o, z in zip(names, lat, lon, h, strict=True)
     }
+
+
+def _check_converted(path: Path, names: list[str], lat: np.ndarray, lon: np.ndarray) -> None:
+    failed = ~(np.isfinite(lat) & np.isfinite(lon))
+    if failed.any():
+        raise InputError(f"{path}: {int(failed.sum())} position(s) cannot be converted from the file's CRS to "
+                         f"WGS84 (first: {names[int(np.argmax(failed))]}); is the CRS line right?")  # fmt: skip
+    if np.any(np.abs(lat) > 90) or np.any(np.abs(lon) > 180):
+        raise InputError(f"{path}: latitude/longitude out of range (is the CRS line right? x is the longitude)")
 
 
 @dataclass(frozen=True)
@@ -276,10 +336,11 @@ def read_gcp_file(path: str | os.PathLike[str]) -> list[GcpObservation]:
         raw.append((name, vals, words[5]))
     if not raw:
         raise InputError(f"{path}: no control point observations after the CRS line")
-    lat, lon = crs.geodetic(np.array([v[0] for _, v, _ in raw]), np.array([v[1] for _, v, _ in raw]))
+    lat, lon, h = crs.geodetic_height(*(np.array([v[k] for _, v, _ in raw]) for k in range(3)))
+    _check_converted(path, [f"{image} {name}" for name, _, image in raw], lat, lon)
     return [
-        GcpObservation(name, float(la), float(lo), v[2], image, v[3], v[4])
-        for (name, v, image), la, lo in zip(raw, lat, lon, strict=True)
+        GcpObservation(name, float(la), float(lo), float(hh), image, v[3], v[4])
+        for (name, v, image), la, lo, hh in zip(raw, lat, lon, h, strict=True)
     ]
 
 

@@ -254,21 +254,40 @@ def write_geo_txt(path: str | os.PathLike[str], names: Sequence[str], lla: np.nd
 
 
 def read_geo_txt(path: str | os.PathLike[str]) -> dict[str, tuple[float, float, float]]:
-    """{image name: (lat, lon, alt)} from an ODM geo.txt in EPSG:4326."""
+    """{image name: (lat, lon, alt)} (WGS84 degrees, metres) from an ODM geo.txt `name x y z` per line.
+
+    The first line names the CRS: EPSG:4326 (x = longitude, y = latitude; read with the standard
+    library alone, as in Blender's Python) or any geographic or projected CRS geo/crs.py reads
+    (EPSG:6346, EPSG:2236 in US survey feet, EPSG:6346+5703, a PROJ string, WKT), converted through
+    pyproj, imported then; heights in the CRS's vertical unit are read into metres, otherwise as given.
+    """
     text = Path(path).read_text(encoding="utf-8").splitlines()
-    if not text or text[0].strip().upper() not in ("EPSG:4326", "WGS84"):
-        raise InputError(f"{path}: first line must be EPSG:4326")
-    out: dict[str, tuple[float, float, float]] = {}
+    header = text[0].strip() if text else ""
+    if not header:
+        raise InputError(f"{path}: first line must name the CRS (EPSG:4326, or a projected CRS such as EPSG:32617)")
+    names: list[str] = []
+    rows: list[tuple[float, float, float]] = []
     for number, line in enumerate(text[1:], start=2):
         words = line.split()
         if not words:
             continue
         if len(words) < 4:
-            raise InputError(f"{path}: line {number}: expected 'name lon lat alt'")
+            raise InputError(f"{path}: line {number}: expected 'name x y z' (lon lat alt for EPSG:4326)")
         try:
-            lon, lat, alt = float(words[1]), float(words[2]), float(words[3])
+            x, y, z = float(words[1]), float(words[2]), float(words[3])
         except ValueError:
-            raise InputError(f"{path}: line {number}: lon, lat, alt must be numbers") from None
-        out[words[0]] = (lat, lon, alt)
-    return out
+            raise InputError(f"{path}: line {number}: x, y, z must be numbers") from None
+        names.append(words[0])
+        rows.append((x, y, z))
+    if " ".join(header.upper().split()) in ("EPSG:4326", "WGS84", "WGS 84"):
+        return {n: (y, x, z) for n, (x, y, z) in zip(names, rows, strict=True)}
+    from ..geo.crs import parse_crs, to_lonlat
 
+    crs = parse_crs(header, f"{path}: first line")
+    xyz = np.array(rows, np.float64).reshape(-1, 3)
+    lon, lat, alt = to_lonlat(crs, xyz[:, 0], xyz[:, 1], xyz[:, 2])
+    failed = ~(np.isfinite(lon) & np.isfinite(lat))
+    if failed.any():
+        raise InputError(f"{path}: {names[int(np.argmax(failed))]}: cannot be converted from {crs.name} to WGS84 "
+                         "(is the first line the file's CRS?)")  # fmt: skip
+    return {n: (float(a), float(o), float(h)) for n, a, o, h in zip(names, lat, lon, alt, strict=True)}

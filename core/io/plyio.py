@@ -5,7 +5,15 @@ global travels as a JSON header comment, so CloudCompare, MeshLab and Blender re
 
     comment debris_twin_geo {"lat": 46.8, "lon": -92.1, "alt": 180.0}
     comment debris_twin_geo {"epsg": 32615, "offset": [576700.0, 5188150.0, 160.0]}
+    comment debris_twin_geo {"epsg": 2236, "offset": [920000.0, 512000.0, 10.0], "crs": "EPSG:2236+6360"}
     comment debris_twin_meta {"stage": "measure", ...}
+
+A projected origin is a CRS and an offset in that CRS's own units (US survey feet for Florida East,
+EPSG:2236): a point's coordinates in the CRS are offset + local / (metres per unit), horizontal and
+vertical unit each (GeoOrigin.to_crs), while the local coordinates stay metres, so that volumes and
+distances need no unit. "epsg" is the horizontal CRS's code where it has one (what readers that know
+no more place points in plan with); "crs", when present, is the whole CRS as geo/crs.py reads it
+("EPSG:6346+5703" for a compound one, else WKT2) and wins over "epsg". Files without it read as before.
 
 The header is checked against the file size before any data is read, so a lying vertex count
 gives a clear error instead of a huge allocation.
@@ -14,14 +22,20 @@ gives a clear error instead of a huge allocation.
 from __future__ import annotations
 
 import json
+import math
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..errors import InputError
 from ..io.atomic import atomic_write
+
+if TYPE_CHECKING:
+    import pyproj
 
 GEO_TAG = "debris_twin_geo"
 META_TAG = "debris_twin_meta"
@@ -36,13 +50,19 @@ _PLY_SIZES = {
 
 @dataclass(frozen=True)
 class GeoOrigin:
-    """Where local (0, 0, 0) is on Earth: WGS84 lat/lon/alt, or a projected CRS (EPSG) plus offset."""
+    """Where local (0, 0, 0) is on Earth: WGS84 lat/lon/alt, or a projected CRS plus offset (in its units).
+
+    `epsg`: the code of the CRS, or of its horizontal part (6346 of "EPSG:6346+5703"); `crs`: the CRS in
+    full where `epsg` does not say it all (a compound CRS, one without a code: WKT2), None otherwise.
+    Build a projected one with `GeoOrigin.of_crs`, which fills both; see the module's doc for the units.
+    """
 
     lat: float | None = None
     lon: float | None = None
     alt: float | None = None
     epsg: int | None = None
     offset: tuple[float, float, float] | None = None
+    crs: str | None = None
 
     def to_json(self) -> str:
         fields = {k: v for k, v in self.__dict__.items() if v is not None}
@@ -57,15 +77,83 @@ class GeoOrigin:
             if not isinstance(raw, dict):
                 raise ValueError("not an object")
             offset = raw.get("offset")
+            crs = raw.get("crs")
+            if crs is not None and (not isinstance(crs, str) or not crs.strip()):
+                raise ValueError(f"crs must be a CRS's text, not {crs!r}")
             return cls(
                 lat=_opt_float(raw.get("lat")),
                 lon=_opt_float(raw.get("lon")),
                 alt=_opt_float(raw.get("alt")),
                 epsg=int(raw["epsg"]) if raw.get("epsg") is not None else None,
                 offset=tuple(float(v) for v in offset) if offset is not None else None,  # type: ignore[arg-type]
+                crs=crs,
             )
         except (ValueError, TypeError, KeyError) as exc:
             raise InputError(f"{where}: unreadable geographic origin comment ({exc})") from None
+
+    # --- Projected origins (pyproj through geo/crs.py, imported on first use) ---
+
+    @classmethod
+    def of_crs(cls, crs: pyproj.CRS | str | int, offset: Sequence[float]) -> GeoOrigin:
+        """A projected origin: `offset` (x, y, z in the CRS's own units) in `crs` (a pyproj CRS, anything
+        geo/crs.parse_crs reads, or an EPSG code). A geographic CRS has no such origin: InputError."""
+        from ..geo import crs as C
+
+        if isinstance(crs, (str, int)):
+            pcrs = C.parse_crs(f"EPSG:{crs}" if isinstance(crs, int) else crs, "the geographic origin's CRS")
+        else:
+            pcrs = crs
+        h = C.horizontal_crs(pcrs)
+        if not h.is_projected:
+            raise InputError(f"{pcrs.name}: a projected origin needs a projected CRS, not a geographic one "
+                             "(give a geographic origin as lat, lon, alt)")  # fmt: skip
+        code, h_code = C.epsg_code(pcrs), C.epsg_code(h)
+        v = C.vertical_crs(pcrs)
+        if code is not None and not pcrs.is_compound:
+            text = None  # "epsg" says it all: the file reads as before
+        elif v is not None and h_code is not None and C.epsg_code(v) is not None:
+            text = f"EPSG:{h_code}+{C.epsg_code(v)}"
+        elif code is not None:
+            text = f"EPSG:{code}"
+        else:
+            text = pcrs.to_wkt("WKT2_2019", pretty=False)
+        if len(offset) != 3 or not all(math.isfinite(float(o)) for o in offset):
+            raise InputError(f"a projected origin's offset must be three finite numbers, not {offset!r}")
+        return cls(epsg=h_code, offset=tuple(float(o) for o in offset), crs=text)  # type: ignore[arg-type]
+
+    @property
+    def crs_text(self) -> str | None:
+        """The CRS of a projected origin as text ("EPSG:32615", "EPSG:6346+5703", WKT2); None for a
+        geographic origin or one that names no CRS."""
+        if self.crs is not None:
+            return self.crs
+        return f"EPSG:{self.epsg}" if self.epsg is not None else None
+
+    def pyproj_crs(self) -> pyproj.CRS:
+        """The pyproj CRS of a projected origin (InputError when the origin has none)."""
+        from ..geo import crs as C
+
+        if self.offset is None or self.crs_text is None:
+            raise InputError("the geographic origin is not a projected CRS with an offset")
+        return C.parse_crs(self.crs_text, "the geographic origin's CRS")
+
+    def units_m(self) -> tuple[float, float]:
+        """(horizontal, vertical) metres per unit of the projected origin's CRS: (1200/3937, ...) for
+        US survey feet."""
+        from ..geo import crs as C
+
+        pcrs = self.pyproj_crs()
+        return C.linear_unit(pcrs)[1], C.vertical_unit(pcrs)[1]
+
+    def to_crs(self, xyz: np.ndarray) -> np.ndarray:
+        """(N, 3) local metres to coordinates in the projected origin's CRS, in its own units."""
+        h, v = self.units_m()
+        return np.asarray(xyz, np.float64) / np.array([h, h, v]) + np.asarray(self.offset, np.float64)
+
+    def from_crs(self, xyz: np.ndarray) -> np.ndarray:
+        """(N, 3) coordinates in the projected origin's CRS (its own units) to local metres."""
+        h, v = self.units_m()
+        return (np.asarray(xyz, np.float64) - np.asarray(self.offset, np.float64)) * np.array([h, h, v])
 
 
 def _opt_float(value: object) -> float | None:

@@ -7,35 +7,51 @@ wants to check a twin against a survey.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
 from ..errors import InputError
-from ..geo.georef import LocalFrame, Similarity, geodetic_from_utm, umeyama, utm_from_geodetic, utm_zone_of_epsg
+from ..geo.georef import LocalFrame, Similarity, umeyama
 from ..io.plyio import GeoOrigin
 
+if TYPE_CHECKING:
+    import pyproj
 
-def to_epsg(xyz: np.ndarray, geo: GeoOrigin, epsg: int) -> np.ndarray:
-    """Coordinates of a cloud with origin `geo` in a WGS84 UTM zone (easting, northing, height)."""
-    target = utm_zone_of_epsg(epsg)
-    if target is None:
-        raise InputError(f"EPSG:{epsg} is not a WGS84 UTM zone")
-    xyz = np.asarray(xyz, np.float64)
+
+def to_epsg(
+    xyz: np.ndarray, geo: GeoOrigin, epsg: int | str | pyproj.CRS, units: Literal["crs", "m"] = "crs"
+) -> np.ndarray:
+    """Coordinates (x, y, height) in a CRS of a cloud with origin `geo`, through pyproj (geo/crs.py).
+
+    `epsg`: an EPSG code, anything geo/crs.parse_crs reads ("EPSG:6346+5703", WKT, PROJ) or a pyproj
+    CRS; any projected or geographic one (longitude, latitude in degrees). units="crs": in the CRS's
+    own units (US survey feet for EPSG:2236); units="m": x, y of a projected CRS and heights in metres,
+    what distances between two clouds need. Heights go through as given (no geoid), in the target's
+    vertical unit.
+    """
+    from ..geo import crs as C
+
+    if isinstance(epsg, (int, str)):
+        target = C.parse_crs(f"EPSG:{epsg}" if isinstance(epsg, int) else epsg, "target CRS")
+    else:
+        target = epsg
+    xyz = np.asarray(xyz, np.float64).reshape(-1, 3)
     if geo.lat is not None and geo.lon is not None:
         lat, lon, h = LocalFrame.from_geo_origin(geo).geodetic_from_enu(xyz)
-    elif geo.epsg is not None and geo.offset is not None:
-        if geo.epsg == epsg:
-            return xyz + np.asarray(geo.offset)
-        src = utm_zone_of_epsg(geo.epsg)
-        if src is None:
-            raise InputError(f"EPSG:{geo.epsg} is not a WGS84 UTM zone")
-        g = xyz + np.asarray(geo.offset)
-        lat, lon = geodetic_from_utm(g[:, 0], g[:, 1], *src)
-        h = g[:, 2]
+        out = C.from_lonlat(target, lon, lat, h)
+    elif geo.offset is not None and geo.crs_text is not None:
+        g = geo.to_crs(xyz)
+        out = C.transform(geo.pyproj_crs(), target, g[:, 0], g[:, 1], g[:, 2])
     else:
         raise InputError("the cloud has no usable geographic origin")
-    e, n = utm_from_geodetic(lat, lon, *target)
-    return np.column_stack([e, n, h])
+    out = np.column_stack(out)
+    if units == "m":
+        h_unit = C.linear_unit(target)[1] if C.is_projected(target) else 1.0
+        out *= np.array([h_unit, h_unit, C.vertical_unit(target)[1]])
+    elif units != "crs":
+        raise ValueError(f"units must be 'crs' or 'm', not {units!r}")
+    return out
 
 
 @dataclass
