@@ -2,8 +2,9 @@
 
 import pytest
 
+from debris_twin.stages.dense import choose_dense_size
 from debris_twin.stages.density import POINTS_PER_CELL_SIDE, dense_size, kept
-from debris_twin.stages.reconstruct import ReconstructOptions, choose_dense_size
+from debris_twin.stages.reconstruct import ReconstructOptions
 
 
 @pytest.mark.parametrize(("per_pixel", "photos", "size", "dense_cm", "words"), [

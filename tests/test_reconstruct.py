@@ -23,7 +23,8 @@ from debris_twin.io.images import scan_images
 from debris_twin.io.plyio import PointCloud, read_ply, write_ply
 from debris_twin.stages.mvs import read_colmap_array
 from debris_twin.stages.project import read_depth_map
-from debris_twin.stages.reconstruct import ReconstructOptions, focal_prior, reconstruct, with_options
+from debris_twin.stages.reconstruct import ReconstructOptions, reconstruct, with_options
+from debris_twin.stages.sfm import focal_prior
 from debris_twin.synth.cloudcompare import compare_clouds, to_epsg
 from sites import brighton_beach
 
@@ -175,8 +176,8 @@ def test_rerun_skips_unchanged_stages(survey):
 def test_fusion_of_empty_depth_maps_is_an_error(survey, tmp_path):
     from debris_twin.errors import DebrisTwinError
     from debris_twin.geo.georef import Similarity
+    from debris_twin.stages.fusion import fuse as _fuse
     from debris_twin.stages.mvs import write_colmap_array
-    from debris_twin.stages.reconstruct import _fuse
 
     _, work, _ = survey
     dense = tmp_path / "dense"
@@ -436,14 +437,8 @@ def test_scale_from_two_points(no_gps):
 
 
 def _main(argv):
-    """The CLI as users run it, with this stage's subcommands (until cli.COMMAND_MODULES lists them)."""
-    modules = cli.COMMAND_MODULES
-    if "cli_reconstruct" not in modules:
-        cli.COMMAND_MODULES = (*modules, "cli_reconstruct")
-    try:
-        return cli.main(argv)
-    finally:
-        cli.COMMAND_MODULES = modules
+    """The CLI as users run it (cli.COMMAND_MODULES lists reconstruct and import_reconstruction)."""
+    return cli.main(argv)
 
 
 def _fails(capsys, argv, expected):

@@ -175,7 +175,7 @@ def test_fusion_in_tiles_gives_the_same_cloud(site, tmp_path, monkeypatch):
     the demo sees most of the site, so the planner would not tile it (no tile would load fewer views); the
     plan is given here, and `plan_fusion_tiles` is tested on its own in test_reconstruct_units."""
     from debris_twin.geo.georef import Similarity
-    from debris_twin.stages import reconstruct as rc
+    from debris_twin.stages import fusion as rc
 
     tmp, truth, truth_views, _ = site
     dense = tmp_path / "dense"
@@ -191,7 +191,7 @@ def test_fusion_in_tiles_gives_the_same_cloud(site, tmp_path, monkeypatch):
     planned = []
     plan = rc.FusionPlan(quarters, 0.0, 0.0)
     monkeypatch.setattr(rc, "plan_fusion_tiles", lambda footprints, budget: planned.append(budget) or plan)
-    result = rc._fuse(dense, with_options(ReconstructOptions(), fusion_memory_gb=0.3), whole.geo, {},
+    result = rc.fuse(dense, with_options(ReconstructOptions(), fusion_memory_gb=0.3), whole.geo, {},
                       Similarity.identity(), "tiled")  # fmt: skip
     # The planner is asked only when one fusion would not fit: 30 maps of 799 x 599 are 0.43 GB.
     assert planned == [0.3 * 2**30] and result["tiles"] == 4 and result["memory_estimate_gb"] == 0.43

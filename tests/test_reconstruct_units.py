@@ -27,17 +27,12 @@ from debris_twin.geo.georef import (
 )
 from debris_twin.io.cameras import look_at
 from debris_twin.io.images import ImageInfo, read_image_info
-from debris_twin.stages.mvs import (
-    DenseView,
-    MvsOptions,
-    consistency_filter,
-    normals_from_depth,
-    read_colmap_array,
-    sweep_view,
-    write_colmap_array,
-)
+from debris_twin.stages.dense import choose_dense_size
+from debris_twin.stages.mvs import DenseView, MvsOptions, read_colmap_array, sweep_view, write_colmap_array
+from debris_twin.stages.mvs_geometry import consistency_filter, normals_from_depth
 from debris_twin.stages.project import read_depth_map
-from debris_twin.stages.reconstruct import ReconstructOptions, choose_dense_size, focal_prior
+from debris_twin.stages.reconstruct import ReconstructOptions
+from debris_twin.stages.sfm import focal_prior
 
 # --- Geodesy ---------------------------------------------------------------------------------------
 
@@ -474,7 +469,12 @@ def test_an_imported_cloud_must_lie_on_the_model(move, refused):
 
 
 def test_depth_maps_move_into_a_new_frame_and_only_those_of_this_stereo_run(tmp_path):
-    from debris_twin.stages.reconstruct import FRAME_FILE, _read_frame, _reframe_stereo, _write_frame
+    from debris_twin.pipeline.workdir import DenseWorkspace
+    from debris_twin.stages.dense import read_frame as _read_frame
+    from debris_twin.stages.dense import reframe_stereo as _reframe_stereo
+    from debris_twin.stages.dense import write_frame as _write_frame
+
+    FRAME_FILE = DenseWorkspace.FRAME
 
     stereo = tmp_path / "stereo"
     (stereo / "depth_maps").mkdir(parents=True)
@@ -533,13 +533,13 @@ def test_similarity_inverse_and_json_round_trip():
     (1586, {"dense_size": 1600, "mapping": "m1"}, "m1", 1586, 1586),  # asked for
 ])  # fmt: skip
 def test_a_new_georeference_keeps_the_dense_size_it_barely_moves(size, earlier, mapping, dense_size, expected):
-    from debris_twin.stages.reconstruct import kept_dense_size
+    from debris_twin.stages.dense import kept_dense_size
 
     assert kept_dense_size(size, ReconstructOptions(dense_size=dense_size), earlier, mapping) == expected
 
 
 def test_fusion_tiles_fit_the_memory_budget_and_drop_only_what_they_say():
-    from debris_twin.stages.reconstruct import FUSION_BYTES_PER_PIXEL, ViewFootprint, plan_fusion_tiles
+    from debris_twin.stages.fusion import FUSION_BYTES_PER_PIXEL, ViewFootprint, plan_fusion_tiles
 
     rng = np.random.default_rng(2)
     # A 10 x 10 grid of nadir views over 100 x 100 m, each with 2,000 depths spread over 20 x 20 m around its

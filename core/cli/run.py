@@ -8,6 +8,27 @@ from pathlib import Path
 from ..pipeline import runner
 
 
+def gigabytes(text: str) -> float:
+    """--memory: a positive number of GB."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not 0 < value < 1e6:  # also refuses nan
+        raise argparse.ArgumentTypeError(f"{text!r} is not a positive number of GB")
+    return value
+
+
+def segment_size(text: str) -> int | str:
+    """--segment-size: a number of pixels, auto or model."""
+    if text in ("auto", "model"):
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of pixels, auto or model") from None
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "run",
@@ -34,13 +55,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--fusion-memory", type=float, default=None, metavar="GB",
                    help="passed to reconstruct: memory fusion may take before it works in tiles of the site "
                    "(default: 60 %% of this machine's)")  # fmt: skip
-    p.add_argument("--memory", type=runner.gigabytes, default=None, metavar="GB",
+    p.add_argument("--memory", type=gigabytes, default=None, metavar="GB",
                    help="the memory the run may plan for, when the machine's is more than it may take (shared "
                    "with other work): fusion's share of it is --fusion-memory's default")  # fmt: skip
     p.add_argument("--mapper", choices=("incremental", "global"), default=None, help="passed to reconstruct")
     p.add_argument("--workers", type=int, default=None, metavar="N",
                    help="passed to reconstruct: processes for the CPU stereo (default: one per core)")  # fmt: skip
-    p.add_argument("--segment-size", type=runner.segment_size, default="auto", metavar="PX|auto|model",
+    p.add_argument("--segment-size", type=segment_size, default="auto", metavar="PX|auto|model",
                    help="the network's long side, passed to segment as --size; auto (default): the one at which "
                    "a network pixel covers the ground the model's volume calibration was fitted at, from the "
                    "reconstruction's ground sample; model: the model's own input size")  # fmt: skip

@@ -3,9 +3,10 @@
 The stages are the stage commands themselves, in order, each reading the files the previous one
 wrote (the work-folder files each command documents), so a run can be inspected or continued stage
 by stage. A stage is skipped when run.json says it finished with the same options, input contents and code, and
-its outputs are still as it left them; a stage that runs makes every later one run too.
-Reconstruct and segment also resume inside themselves. The keys hold no paths and no times, so a
-work folder moved or copied elsewhere (with its images, or a copy of them) resumes where it was.
+its outputs are still as it left them (the rule of pipeline/provenance.py, which reconstruct's own steps follow
+too); a stage that runs makes every later one run too. Reconstruct and segment also resume inside themselves.
+The keys hold no paths and no times, so a work folder moved or copied elsewhere (with its images, or a copy
+of them) resumes where it was.
 run.json records options, versions, per-stage times and peak memory and the checksums of the
 input images. A work folder that `import-reconstruction` filled keeps that reconstruction: the run
 starts at segment, refuses reconstruct's options, and runs the later stages again whenever what was
@@ -28,10 +29,11 @@ from .. import __version__
 from ..errors import DebrisTwinError, InputError
 from ..geo.georef import ground_sample
 from ..io.atomic import atomic_write
+from ..io.images import list_images
 from ..pipeline.provenance import DictRecords, Steps, content_stamp, digest, file_digest, portable
 from ..pipeline.runwatch import GB, LineProgress, MemoryWatch, describe_exit, line_progress_needed
 from ..pipeline.workdir import WorkDir
-from ..stages.segment import DEFAULT_MODEL, list_images
+from ..stages.segment import DEFAULT_MODEL
 
 PACKAGE = Path(__file__).resolve().parents[1]  # the installed debris_twin
 # The render stage runs the Blender extension's headless renderer, installed beside the engine.
@@ -104,30 +106,11 @@ def _duration(seconds: float) -> str:
     return f"{seconds:.1f} s" if seconds < 120 else f"{int(seconds // 60)} min {int(seconds % 60):02d} s"
 
 
-def gigabytes(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = float("nan")
-    if not 0 < value < 1e6:  # also refuses nan
-        raise argparse.ArgumentTypeError(f"{text!r} is not a positive number of GB")
-    return value
-
-
 def _fusion_memory(args: argparse.Namespace) -> float:
     """reconstruct's --fusion-memory from --memory: the share it takes of the machine's, of that."""
-    from ..stages.reconstruct import FUSION_MEMORY_SHARE
+    from ..stages.fusion import FUSION_MEMORY_SHARE
 
     return round(FUSION_MEMORY_SHARE * args.memory, 2)
-
-
-def segment_size(text: str) -> int | str:
-    if text in ("auto", "model"):
-        return text
-    try:
-        return int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number of pixels, auto or model") from None
 
 
 def _ground_sample(work: Path) -> float | None:

@@ -28,15 +28,11 @@ from ..errors import InputError
 from ..geo.georef import Similarity
 from ..io.atomic import atomic_write
 from ..io.plyio import GeoOrigin, PointCloud, make_points, read_ply, write_ply
-from ..stages.reconstruct import (
-    ReconstructOptions,
-    _fresh_dir,
-    _georeference,
-    _quiet_pycolmap,
-    _replace_dir,
-    _versions,
-    check_scale_from,
-)
+from ..pipeline.workdir import DenseWorkspace, WorkDir
+from ..stages.folders import fresh_dir, replace_dir
+from ..stages.georeference import check_scale_from, georeference
+from ..stages.reconstruct import ReconstructOptions, versions
+from ..stages.sfm import quiet_pycolmap
 
 
 def find_model_dir(path: Path) -> Path:
@@ -143,9 +139,9 @@ def check_cloud_on_model(rec, cloud_xyz: np.ndarray, where: Path,  # noqa: ANN00
     if off > allowed:
         raise InputError(f"{where}: the cloud is not in the model's frame: the model's sparse points lie a median "
                          f"{off:.3g} units from it, against {allowed:.3g} for a cloud in that frame ({spacing:.3g} "
-                         "between its points); export the cloud in the model's coordinates (as COLMAP's fused.ply "
-                         "is), or model and cloud in one projected CRS (then --epsg N); --trust-cloud-frame to "
-                         "skip this check")  # fmt: skip
+                         "between its points); export the cloud in the model's coordinates (as COLMAP's "
+                         f"{DenseWorkspace.FUSED} is), or model and cloud in one projected CRS (then --epsg N); "
+                         "--trust-cloud-frame to skip this check")  # fmt: skip
     if cloud_grey is None:
         return
     near = distance <= allowed  # where the two meet: a cloud cropped smaller than the model says nothing beyond
@@ -161,6 +157,52 @@ def check_cloud_on_model(rec, cloud_xyz: np.ndarray, where: Path,  # noqa: ANN00
                          "it); export the cloud in the model's coordinates, or both in one projected CRS (--epsg N); "
                          "--trust-cloud-frame if its colours are not the photos' (intensity, another camera)")
         # fmt: skip
+
+
+def _frame_without_gps(rec, dense: PointCloud | None, epsg: int | None,  # noqa: ANN001 (pycolmap)
+                       scale_from: tuple[float, ...] | None, staged_sparse: Path,
+                       warnings: list[str]) -> tuple[Similarity, GeoOrigin | None, bool, dict, PointCloud | None]:
+    """Without GPS or control points: the model (and cloud) kept in the frame they are in, a projected CRS
+    (--epsg, or the LAS cloud's) or the cloud's own origin; else scaled by --scale-from; else unscaled. The
+    model is written to `staged_sparse` in it. Returns (the similarity still to apply to the cloud, the
+    origin, unscaled, the record, the cloud, shifted by the CRS's round offset where it was not yet)."""
+    code = epsg if epsg is not None else (dense.geo.epsg if dense is not None and dense.geo else None)
+    if code is not None:
+        # Model (and a PLY cloud) are in the projected CRS; a LAS cloud was already shifted when read.
+        centres = np.array([rec.images[i].projection_center() for i in rec.reg_image_ids()])
+        if dense is not None and dense.geo is not None and dense.geo.offset is not None:
+            offset = np.array(dense.geo.offset)
+        else:
+            offset = np.round(centres.mean(axis=0))
+        sim = Similarity(1.0, np.eye(3), -offset)
+        origin = GeoOrigin(epsg=int(code), offset=tuple(float(v) for v in offset))
+        unscaled = False
+        if dense is not None and dense.geo is None:
+            dense = PointCloud(dense.points, None, dense.meta)
+            dense.points["x"] -= offset[0]
+            dense.points["y"] -= offset[1]
+            dense.points["z"] -= offset[2]
+        info = {"source": f"EPSG:{code}"}
+    elif dense is not None and dense.geo is not None:
+        sim, origin, unscaled = Similarity.identity(), dense.geo, bool(dense.meta.get("unscaled", False))
+        # The cloud keeps its placement, and with it what its maker knew of its scale.
+        info = {"source": "cloud geo origin", "scale_sigma": dense.meta.get("scale_sigma")}
+    elif scale_from is not None:
+        s = scale_from[6] / check_scale_from(scale_from)
+        sim, origin, unscaled = Similarity(s, np.eye(3), np.zeros(3)), None, False
+        info = {"source": "scale_from", "scale": s}
+    else:
+        sim, origin, unscaled = Similarity.identity(), None, True
+        info = {"source": "none"}
+        warnings.append("no GPS, control points or CRS: the imported reconstruction is not metric")
+    rec.transform(sim.to_pycolmap())
+    fresh_dir(staged_sparse)
+    rec.write_binary(str(staged_sparse))
+    with atomic_write(staged_sparse / WorkDir.GEO_ORIGIN, "w") as handle:
+        json.dump({"geo": json.loads(origin.to_json()) if origin else None, "unscaled": unscaled}, handle)
+    if dense is not None and code is not None:
+        sim = Similarity.identity()  # already shifted above
+    return sim, origin, unscaled, info, dense
 
 
 def import_reconstruction(
@@ -181,7 +223,7 @@ def import_reconstruction(
     from ..io.cameras import open_reconstruction
     from ..io.images import scan_images
 
-    _quiet_pycolmap(False)
+    quiet_pycolmap(False)
     model_dir = find_model_dir(Path(colmap_dir))
     workdir = Path(workdir)
     if scale_from is not None:
@@ -208,14 +250,14 @@ def import_reconstruction(
     has_gps = sum(1 for n in registered if (n in infos and infos[n].has_gps) or n in positions) >= 3
     warnings: list[str] = []
     workdir.mkdir(parents=True, exist_ok=True)
-    sparse = workdir / "sparse"
+    work = WorkDir(workdir)
     # Model and cloud are written beside the old ones and put in place together at the end, so that
     # a failure on the way (a full disk while writing the cloud) leaves the previous import whole.
-    staged_sparse = workdir / ".sparse.import"
+    staged_sparse = work.root / f".{WorkDir.SPARSE}.import"
     info: dict
     if gcp or has_gps:
         options = ReconstructOptions(geo=geo, gcp=gcp, scale_from=scale_from)
-        info = _georeference(model_dir, staged_sparse, infos, positions, options, warnings)
+        info = georeference(model_dir, staged_sparse, infos, positions, options, warnings)
         sim = Similarity(info["similarity"]["scale"], np.array(info["similarity"]["rotation"]),
                          np.array(info["similarity"]["translation"]))  # fmt: skip
         origin = GeoOrigin(**info["geo"]) if info.get("geo") else None
@@ -223,45 +265,10 @@ def import_reconstruction(
         if dense is not None and dense.geo is not None:
             warnings.append(f"{cloud}: its own geographic origin is replaced by the new alignment")
     else:
-        code = epsg if epsg is not None else (dense.geo.epsg if dense is not None and dense.geo else None)
-        if code is not None:
-            # Model (and a PLY cloud) are in the projected CRS; a LAS cloud was already shifted when read.
-            centres = np.array([rec.images[i].projection_center() for i in rec.reg_image_ids()])
-            if dense is not None and dense.geo is not None and dense.geo.offset is not None:
-                offset = np.array(dense.geo.offset)
-            else:
-                offset = np.round(centres.mean(axis=0))
-            sim = Similarity(1.0, np.eye(3), -offset)
-            origin = GeoOrigin(epsg=int(code), offset=tuple(float(v) for v in offset))
-            unscaled = False
-            if dense is not None and dense.geo is None:
-                dense = PointCloud(dense.points, None, dense.meta)
-                dense.points["x"] -= offset[0]
-                dense.points["y"] -= offset[1]
-                dense.points["z"] -= offset[2]
-            info = {"source": f"EPSG:{code}"}
-        elif dense is not None and dense.geo is not None:
-            sim, origin, unscaled = Similarity.identity(), dense.geo, bool(dense.meta.get("unscaled", False))
-            # The cloud keeps its placement, and with it what its maker knew of its scale.
-            info = {"source": "cloud geo origin", "scale_sigma": dense.meta.get("scale_sigma")}
-        elif scale_from is not None:
-            s = scale_from[6] / check_scale_from(scale_from)
-            sim, origin, unscaled = Similarity(s, np.eye(3), np.zeros(3)), None, False
-            info = {"source": "scale_from", "scale": s}
-        else:
-            sim, origin, unscaled = Similarity.identity(), None, True
-            info = {"source": "none"}
-            warnings.append("no GPS, control points or CRS: the imported reconstruction is not metric")
-        rec.transform(sim.to_pycolmap())
-        _fresh_dir(staged_sparse)
-        rec.write_binary(str(staged_sparse))
-        with atomic_write(staged_sparse / "geo_origin.json", "w") as handle:
-            json.dump({"geo": json.loads(origin.to_json()) if origin else None, "unscaled": unscaled}, handle)
-        if dense is not None and code is not None:
-            sim = Similarity.identity()  # already shifted above
+        sim, origin, unscaled, info, dense = _frame_without_gps(rec, dense, epsg, scale_from, staged_sparse, warnings)
     n_points = None
-    fused = workdir / "dense" / "fused.ply"
-    staged_cloud = fused.with_name(".fused.import.ply")
+    fused = work.fused
+    staged_cloud = fused.with_name(DenseWorkspace.IMPORTED_FUSED)
     if dense is not None:
         if gcp or has_gps:
             xyz = sim.apply(in_file)  # the model's similarity, so the cloud in the model's frame as it was
@@ -272,12 +279,12 @@ def import_reconstruction(
                 "scale_sigma": info.get("scale_sigma")}  # fmt: skip
         write_ply(staged_cloud, PointCloud(make_points(xyz, **fields), origin, meta))
         n_points = len(xyz)
-    _replace_dir(staged_sparse, sparse)
+    replace_dir(staged_sparse, work.sparse)
     if dense is not None:
         os.replace(staged_cloud, fused)
     report = {
         "imported": {"model": str(model_dir.resolve()), "cloud": str(Path(cloud).resolve()) if cloud else None},
-        "versions": _versions(),
+        "versions": versions(),
         "registered": registered,
         "rejected": {},
         "georef": {**info, "geo": json.loads(origin.to_json()) if origin else None},
@@ -285,9 +292,20 @@ def import_reconstruction(
         "dense": {"points": n_points},
         "warnings": warnings,
     }
-    with atomic_write(workdir / "reconstruction.json", "w") as handle:
+    with atomic_write(work.reconstruction, "w") as handle:
         json.dump(report, handle, indent=1, default=str)
-    stale = workdir / ".stages"
+    stale = work.step_records
     if stale.exists():
         shutil.rmtree(stale)  # a later `reconstruct` in this folder must not take these files for its own
     return report
+
+
+def summary(report: dict, workdir: str | os.PathLike[str]) -> list[str]:
+    """What `debris-twin import-reconstruction` says of an import (its warnings aside)."""
+    work = WorkDir(workdir)
+    lines = [f"imported {len(report['registered'])} registered images; frame: {report['georef'].get('source')}"
+             + ("; not metric" if report["unscaled"] else "")]  # fmt: skip
+    if report["dense"]["points"] is not None:
+        lines.append(f"wrote {work.fused} ({report['dense']['points']} points)")
+    lines.append(f"wrote {work.sparse} and {work.reconstruction}")
+    return lines
