@@ -7,11 +7,12 @@ import numpy as np
 import pytest
 
 from debris_twin.cli.main import main
+from debris_twin.geo.crs import utm_crs
 from debris_twin.geo.georef import LocalFrame, utm_from_geodetic
 from debris_twin.io.debris_table import read_table
 from debris_twin.io.plyio import GeoOrigin, PointCloud, read_ply, write_ply
 from debris_twin.io.tables import load_classes
-from debris_twin.stages.export import FAST_UTM_MIN_POINTS, to_lon_lat, to_utm, write_geojson, write_las
+from debris_twin.stages.export import FAST_MIN_POINTS, to_lon_lat, to_output_crs, write_geojson, write_las
 from debris_twin.synth.synthetic import GroundPlane, SiteObject, SyntheticSite, sample_site
 from sites import FT
 
@@ -100,14 +101,15 @@ def test_utm_of_a_large_cloud_equals_the_exact_transform(size_m, fast, monkeypat
     import debris_twin.stages.export as export
 
     rng = np.random.default_rng(5)
-    n = FAST_UTM_MIN_POINTS + 1000
+    n = FAST_MIN_POINTS + 1000
     xyz = np.column_stack([rng.uniform(-size_m / 2, size_m / 2, (n, 2)), rng.uniform(-5, 40, n)])
     geo = GeoOrigin(lat=-33.9, lon=151.2, alt=20.0)  # southern hemisphere, zone 56
     calls = []
-    real = export._utm_by_polynomial
-    monkeypatch.setattr(export, "_utm_by_polynomial", lambda *a: calls.append(r := real(*a)) or r)
-    utm, zone, south = to_utm(geo, xyz, "cloud")
-    assert (zone, south) == (56, True) and (calls[0] is not None) == fast
+    real = export._by_polynomial
+    monkeypatch.setattr(export, "_by_polynomial", lambda *a: calls.append(r := real(*a)) or r)
+    crs = utm_crs(geo.lon, geo.lat)
+    utm, zone, south = to_output_crs(geo, xyz, crs, "cloud"), 56, True
+    assert crs.to_epsg() == 32756 and (calls[0] is not None) == fast
     frame = LocalFrame.from_geo_origin(geo)
     lat, lon, h = frame.geodetic_from_enu(xyz)
     easting, northing = utm_from_geodetic(lat, lon, zone, south)

@@ -52,6 +52,21 @@ def test_run_finds_every_object_and_measures_the_stacks(run_dir, capsys):
             assert abs(obj["volume_error"]) < 0.09, obj
 
 
+def test_debris_csv_puts_the_objects_on_the_map_within_half_a_metre(run_dir):
+    # debris.csv's own latitude and longitude, taken into the site's frame through the camera similarity
+    # (the GPS's error of the whole run): where a GIS user of the table would find each object.
+    work, _ = run_dir
+    assert main(["evaluate", str(work), str(DEMO)]) == 0
+    result = json.loads((work / "evaluation.json").read_text())
+    distances = {o["truth"]: o["map_distance_m"] for o in result["objects"]}
+    # Seen up to 0.42 m: the measuring's offsets (distance_m, from the local x, y), which the table's
+    # map columns carry over to the millimetre.
+    assert len(distances) == 12 and max(distances.values()) < 0.5, distances
+    assert result["summary"]["max_map_distance_m"] == max(distances.values())
+    for obj in result["objects"]:
+        assert abs(obj["map_distance_m"] - obj["distance_m"]) < 0.002, obj
+
+
 def test_run_records_itself_and_resumes(run_dir, capsys):
     work, args = run_dir
     state = json.loads((work / "run.json").read_text())

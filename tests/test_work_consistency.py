@@ -72,6 +72,8 @@ def test_a_table_with_rows_removed_or_only_its_header_is_refused(tmp_path, two_r
     ("mass_kg", "nan", "mass_kg is nan"),
     ("volume_m3", "-0.5", "volume_m3 is negative"),
     ("ke_cat3_J", "inf", "ke_cat3_J must be a finite number >= 0"),
+    ("latitude", "95.000000000", "latitude is 95.000000000, beyond +-90 degrees"),
+    ("easting", "nan", "easting is nan"),
 ])  # fmt: skip
 @pytest.mark.parametrize("reader", ["risk", "report", "export"])
 def test_a_value_out_of_range_is_refused_by_every_reader(tmp_path, two_runs, capsys, column, value, expected, reader):

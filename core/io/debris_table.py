@@ -1,4 +1,5 @@
-"""debris.csv: the per-object table that measure writes and risk extends (see docs/contracts.md).
+"""debris.csv: the per-object table that measure writes and risk extends (see docs/contracts.md and the
+columns in docs/commands.md).
 
 The table and the cloud written beside it (measured.ply by measure, risk.ply by risk) are one result.
 The cloud is written first and carries the digest of the table that follows it (`table_digest` over
@@ -19,11 +20,18 @@ from pathlib import Path
 from ..errors import InputError
 from ..io.atomic import atomic_write
 
+# Where each object is on the map, beside its local x, y, z (the centroid of its points): WGS84 latitude
+# and longitude (degrees), easting and northing in the output CRS (its units: US survey feet for
+# EPSG:2236), and that CRS, named in every row ("EPSG:32617", "EPSG:6346+5703", else WKT2). All empty for
+# a cloud without a georeference. Where the CRS comes from: stages/export.py's output_crs.
+GEO_COLUMNS = ("latitude", "longitude", "easting", "northing", "crs")
 MEASURE_COLUMNS = (
-    "id", "class", "n_points", "x", "y", "z", "footprint_m2", "height_m", "volume_m3", "volume_err_m3", "mass_kg",
-    "labelled_as", "unclassified_reason", "volume_method",
+    "id", "class", "n_points", "x", "y", "z", *GEO_COLUMNS, "footprint_m2", "height_m", "volume_m3", "volume_err_m3",
+    "mass_kg", "labelled_as", "unclassified_reason", "volume_method",
 )  # fmt: skip
-_NUMBERS = MEASURE_COLUMNS[3:11]
+_NUMBERS = ("x", "y", "z", "footprint_m2", "height_m", "volume_m3", "volume_err_m3", "mass_kg")
+_GEO_NUMBERS = GEO_COLUMNS[:4]  # numbers, or empty without a georeference
+_GEO_RANGE = {"latitude": 90.0, "longitude": 180.0}
 _NON_NEGATIVE = ("footprint_m2", "height_m", "volume_m3", "volume_err_m3", "mass_kg")
 # An object that fits no class (stages/plausibility.py): its class column says so, its mass and energies
 # are left empty (no density to give it), and `labelled_as` keeps the class its labels had.
@@ -31,7 +39,8 @@ UNCLASSIFIED = "unclassified"
 MEASURE_DIGEST = "table_digest"  # cloud metadata keys
 RISK_DIGEST = "risk_table_digest"
 _DECIMALS = {
-    "x": 3, "y": 3, "z": 3, "footprint_m2": 4, "height_m": 4, "volume_m3": 5, "volume_err_m3": 5, "mass_kg": 2,
+    "x": 3, "y": 3, "z": 3, "latitude": 9, "longitude": 9, "easting": 3, "northing": 3, "footprint_m2": 4,
+    "height_m": 4, "volume_m3": 5, "volume_err_m3": 5, "mass_kg": 2,
     "u_flight_mps": 2,
 }  # fmt: skip
 
@@ -94,6 +103,18 @@ def _number(raw: dict, column: str) -> float | None:
     return value
 
 
+def _geo_number(raw: dict, column: str) -> float | None:
+    text = raw[column]
+    if text == "":
+        return None
+    value = float(text)
+    if not math.isfinite(value):
+        raise ValueError(f"{column} is {text}")
+    if abs(value) > _GEO_RANGE.get(column, math.inf):
+        raise ValueError(f"{column} is {text}, beyond +-{_GEO_RANGE[column]:g} degrees")
+    return value
+
+
 _RISK_NUMBERS = ("flies_from_cat", "u_flight_mps")
 
 
@@ -145,6 +166,8 @@ def _parse(reader: csv.DictReader, path: Path) -> Table:
                 row[c] = int(raw[c])
             for c in _NUMBERS:
                 row[c] = _number(raw, c)
+            for c in _GEO_NUMBERS:
+                row[c] = _geo_number(raw, c)
         except ValueError as exc:
             detail = f" ({exc})" if "is " in str(exc) else ""
             raise InputError(f"{path}: line {line}: unreadable number{detail}") from None

@@ -87,6 +87,7 @@ class WorkDir:
     HEATMAP_KE = "heatmap_ke.png"
     HEATMAP_CATEGORY = "heatmap_cat{category}.png"
     HEATMAP_PATTERNS = ("heatmap_cat*.png", "heatmap_ke.png")
+    HEATMAP_GEOTIFF = "heatmaps.tif"  # the heatmaps' energies as GeoTIFF bands, in the output CRS
     # render, export, report
     RENDERS = "renders"
     RENDERS_RECORD = "renders.json"  # inside renders/
@@ -163,6 +164,10 @@ class WorkDir:
 
     def heatmap(self, category: int) -> Path:
         return self.root / self.HEATMAP_CATEGORY.format(category=category)
+
+    @property
+    def heatmap_geotiff(self) -> Path:
+        return self.root / self.HEATMAP_GEOTIFF
 
     def heatmaps(self) -> list[Path]:
         """The heatmaps there are now, of every category and the maximum over them."""

@@ -1,14 +1,28 @@
-"""Top-down heatmaps of kinetic energy per location, with a legend and a scale bar (matplotlib)."""
+"""Top-down heatmaps of kinetic energy per location: PNGs with a legend and a scale bar (matplotlib), and
+the same energies as a georeferenced raster (a Cloud Optimized GeoTIFF, io/geotiff.py) for a GIS.
+
+A PNG is drawn in the cloud's local metres (east-north-up around a WGS84 origin, or a projected CRS's
+grid). That frame is turned against any map grid by the meridian convergence (a degree or two in a
+UTM zone away from its central meridian) and scaled by it, so the GeoTIFF is not the PNG's raster
+relabelled: the points' positions are first converted to the output CRS, then rastered on a grid
+north-up in that CRS (`energy_raster`), cell for cell what the PNG shows (`raster_max`: the largest
+energy among a cell's points) on cells of the same size.
+"""
 
 from __future__ import annotations
 
 import math
 import os
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..io.atomic import atomic_write
+
+if TYPE_CHECKING:
+    import pyproj
 
 # Reference missile energies, marked on the colour bar so a reader can place a number
 # (ASTM E1996 impact levels; FEMA P-361 tornado shelter missile).
@@ -128,3 +142,51 @@ def render_heatmap(
     with atomic_write(path, "wb") as handle:
         fig.savefig(handle, format="png")
     plt.close(fig)
+
+
+@dataclass(frozen=True)
+class EnergyRaster:
+    """Per-cell energies on a grid north-up in a CRS: what the GeoTIFF holds."""
+
+    bands: dict[str, np.ndarray]  # name -> (rows, cols) float64: J; 0 where surveyed without energy; NaN: no point
+    origin: tuple[float, float]  # (west, north) edges of the top-left cell, in the CRS's units
+    cell: float  # in the CRS's units
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return next(iter(self.bands.values())).shape
+
+    @property
+    def bounds(self) -> tuple[float, float, float, float]:
+        """(west, south, east, north) of the grid's outer edges, rasterio's order."""
+        rows, cols = self.shape
+        west, north = self.origin
+        return west, north - rows * self.cell, west + cols * self.cell, north
+
+
+def energy_raster(xy: np.ndarray, energies: Mapping[str, np.ndarray], cell: float) -> EnergyRaster:
+    """Rasters per-point energies (J) of points at `xy` (N, 2; x east, y north, in a CRS's units) on a
+    north-up grid of `cell` over the points' extent: per cell the largest energy of its points (the
+    PNG's rule), 0 where the cell holds points but none with energy (surveyed, nothing that flies), NaN
+    where it holds none (not surveyed)."""
+    xy = np.asarray(xy, np.float64)
+    xmin, ymin = xy.min(axis=0)
+    xmax, ymax = xy.max(axis=0)
+    extent = (float(xmin), float(xmax), float(ymin), float(ymax))
+    surveyed = np.isfinite(raster_max(xy, np.zeros(len(xy)), extent, cell))
+    bands = {}
+    for name, ke in energies.items():
+        ke = np.asarray(ke, np.float64)
+        energy = raster_max(xy, np.where(ke > 0, ke, -np.inf), extent, cell)
+        bands[str(name)] = np.where(np.isnan(energy), np.where(surveyed, 0.0, np.nan), energy)
+    return EnergyRaster(bands, (extent[0], extent[3]), float(cell))
+
+
+def write_energy_geotiff(path: str | os.PathLike[str], raster: EnergyRaster, crs: pyproj.CRS,
+                         tags: Mapping[str, str] | None = None) -> None:  # fmt: skip
+    """The raster as a Cloud Optimized GeoTIFF in `crs` (io/geotiff.py): one float32 band per name, in J,
+    NaN for no data, with averaged overviews."""
+    from ..io.geotiff import write_geotiff
+
+    write_geotiff(path, raster.bands, origin=raster.origin, pixel_size=raster.cell, crs=crs, units="J",
+                  tags=tags)  # fmt: skip

@@ -52,14 +52,14 @@ import math
 import os
 import sys
 from dataclasses import asdict, dataclass, field
-from typing import TextIO
+from typing import TYPE_CHECKING, TextIO
 
 import numpy as np
 
 from ..errors import InputError
 from ..geo.ground import Plane
-from ..io.debris_table import MEASURE_COLUMNS, MEASURE_DIGEST, UNCLASSIFIED, table_digest, write_table
-from ..io.plyio import PointCloud, check_coordinate_precision, write_ply
+from ..io.debris_table import GEO_COLUMNS, MEASURE_COLUMNS, MEASURE_DIGEST, UNCLASSIFIED, table_digest, write_table
+from ..io.plyio import GeoOrigin, PointCloud, check_coordinate_precision, write_ply
 from ..io.tables import ClassTable, DebrisClass
 from ..pipeline.workdir import WorkDir
 from .measure_footprint import _perimeter_cells, _plan_cover, _plan_extent, _PlanCover
@@ -83,6 +83,9 @@ from .measure_ground import (
 from .measure_uncertainty import OUTLINE_SIGMA_SPACINGS, cloud_scale_sigma, debris_spacing, outline_sigma, volume_error
 from .plausibility import Measured, assess, per_object_evidence
 from .rods import measure_rod
+
+if TYPE_CHECKING:
+    import pyproj
 
 TOP_HEIGHT_PERCENTILE = 90  # of an object's cell heights: its height for the plausibility check
 MIN_GRID_SPACINGS = 1.25  # the finest grid that still measures, in debris-point spacings (see measure_cloud)
@@ -537,29 +540,57 @@ def measured_cloud(cloud: PointCloud, result: MeasureResult, rows: list[dict]) -
     return out
 
 
-def table_rows(result: MeasureResult) -> list[dict]:
-    """The rows of debris.csv, one per object, in the measure columns."""
+def table_rows(result: MeasureResult, geo: GeoOrigin | None = None, crs: pyproj.CRS | str | None = None,
+               where: str = "cloud") -> list[dict]:  # fmt: skip
+    """The rows of debris.csv, one per object, in the measure columns; where on the map each one is from the
+    cloud's origin `geo` (empty without one), its easting and northing in `crs` (stages/export.py's
+    output_crs: by default the cloud's projected CRS, else the site's UTM zone)."""
+    located = object_locations(result.objects, geo, crs, where)
     return [
         {
             "id": o.id, "class": UNCLASSIFIED if o.is_unclassified else o.class_name, "n_points": o.n_points,
-            "x": o.x, "y": o.y, "z": o.z, "footprint_m2": o.footprint_m2, "height_m": o.height_m,
+            "x": o.x, "y": o.y, "z": o.z, **place, "footprint_m2": o.footprint_m2, "height_m": o.height_m,
             "volume_m3": o.volume_m3, "volume_err_m3": o.volume_err_m3,
             "mass_kg": None if o.is_unclassified else o.mass_kg, "labelled_as": o.class_name,
             "unclassified_reason": o.unclassified_reason, "volume_method": o.volume_method,
         }  # fmt: skip
-        for o in result.objects
+        for o, place in zip(result.objects, located, strict=True)
     ]
 
 
-def write_outputs(outdir: str | os.PathLike[str], cloud: PointCloud, result: MeasureResult) -> WorkDir:
+def object_locations(objects: list[DebrisObject], geo: GeoOrigin | None, crs: pyproj.CRS | str | None,
+                     where: str) -> list[dict]:  # fmt: skip
+    """debris.csv's GEO_COLUMNS of each object's centroid: WGS84 latitude and longitude, easting and northing
+    in the output CRS and its name; all None where the cloud has no georeference."""
+    from .export import crs_name, is_georeferenced, local_to_lonlat, output_crs, to_output_crs
+
+    if not is_georeferenced(geo):
+        return [dict.fromkeys(GEO_COLUMNS) for _ in objects]
+    pcrs = output_crs(geo, crs, where)  # a bad CRS is refused on a site without objects too
+    if not objects:
+        return []
+    xyz = np.array([[o.x, o.y, o.z] for o in objects], dtype=np.float64)
+    lon, lat, _ = local_to_lonlat(geo, xyz, where)
+    placed = to_output_crs(geo, xyz, pcrs, where)
+    if not (np.isfinite(lon).all() and np.isfinite(lat).all() and np.isfinite(placed[:, :2]).all()):
+        raise InputError(f"{where}: some objects cannot be converted to WGS84 or {pcrs.name} (is the site inside "
+                         "the CRS's area?)")  # fmt: skip
+    name = crs_name(pcrs)
+    return [{"latitude": float(la), "longitude": float(lo), "easting": float(e), "northing": float(n), "crs": name}
+            for la, lo, e, n in zip(lat, lon, placed[:, 0], placed[:, 1], strict=True)]  # fmt: skip
+
+
+def write_outputs(outdir: str | os.PathLike[str], cloud: PointCloud, result: MeasureResult,
+                  crs: pyproj.CRS | str | None = None) -> WorkDir:  # fmt: skip
     """Write measured.ply, then debris.csv, into the work folder `outdir`, after removing what risk made of
-    the previous table (risk.ply and the heatmaps). Returns the work folder."""
+    the previous table (risk.ply and the heatmaps). `crs`: the table's easting and northing (default: see
+    table_rows). Returns the work folder."""
     work = WorkDir(outdir)
+    rows = table_rows(result, cloud.geo, crs)  # a CRS that fails fails before anything is removed
     # What risk made of the previous table goes first: an interruption then leaves measure's old pair,
     # or its new cloud before its new table, which readers refuse as not belonging together.
-    for stale in (*work.root.glob(WorkDir.RISK), *work.heatmaps()):  # none under a path that is not a folder
-        stale.unlink()
-    rows = table_rows(result)
+    for stale in (*work.root.glob(WorkDir.RISK), *work.heatmaps(), *work.root.glob(WorkDir.HEATMAP_GEOTIFF)):
+        stale.unlink()  # (glob: none under a path that is not a folder)
     write_ply(work.measured, measured_cloud(cloud, result, rows))
     write_table(work.debris_table, list(MEASURE_COLUMNS), rows)
     return work

@@ -14,6 +14,9 @@
   - KE = 1/2 m_unit u^2 when U >= U_f, else 0.
 Both models report U_f and the lowest category whose lower-bound speed reaches it
 (`flies_from_cat`, 0 when even category 5's lower bound is below U_f).
+
+The heatmaps: a PNG per case, and for a georeferenced cloud heatmaps.tif, the same energies as one
+GeoTIFF band per case on a grid north-up in the output CRS (stages/heatmap.py), for a GIS.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ import math
 import os
 import re
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -38,7 +42,11 @@ from ..io.debris_table import (
 from ..io.plyio import PointCloud, read_ply, write_ply
 from ..io.tables import Category, ClassTable, DebrisClass
 from ..pipeline.workdir import WorkDir
-from .heatmap import render_heatmap, shared_range, site_backdrop
+from .export import crs_name, is_georeferenced, parse_output_crs, table_crs, to_output_crs
+from .heatmap import Backdrop, energy_raster, render_heatmap, shared_range, site_backdrop, write_energy_geotiff
+
+if TYPE_CHECKING:
+    import pyproj
 
 AIR_DENSITY_KG_M3 = 1.225  # ISA sea level
 GRAVITY_M_S2 = 9.80665
@@ -161,18 +169,23 @@ def urgency(flies_from_cat: int, design_ke_j: float) -> tuple[int, float]:
 
 def rate_workdir(outdir: str | os.PathLike[str], classes: ClassTable, categories: tuple[Category, ...],
                  cases: list[WindCase], model: str, flight_distance_m: float = DEFAULT_FLIGHT_DISTANCE_M,
-                 heatmaps: bool = True) -> list[dict]:  # fmt: skip
+                 heatmaps: bool = True, crs: pyproj.CRS | str | None = None) -> list[dict]:  # fmt: skip
     """risk's stage in a work folder after measure: each object's energy per case, written as risk.ply (the
-    energies per point) and then debris.csv with the energy columns, and last the heatmaps. Returns the rows
-    of the table as written."""
+    energies per point) and then debris.csv with the energy columns, and last the heatmaps: the PNGs, and for
+    a georeferenced cloud the GeoTIFF of their energies in `crs` (a pyproj CRS or what
+    stages/export.parse_output_crs reads; default: the CRS of debris.csv's easting and northing). Returns the
+    rows of the table as written."""
     if not flight_distance_m > 0:
         raise InputError(f"--flight-distance must be > 0, got {flight_distance_m}")
+    pcrs = parse_output_crs(crs) if isinstance(crs, str) else crs  # a bad CRS before anything is read
     work = WorkDir(outdir)
     rows = read_table(work.debris_table)
     cloud = read_ply(work.measured)
     if not cloud.has("instance"):
         raise InputError(f"{work.measured}: no 'instance' property (run `debris-twin measure` first)")
     check_table_for(rows, cloud.meta, work.measured)
+    if heatmaps and is_georeferenced(cloud.geo) and pcrs is None:
+        pcrs = table_crs(rows, cloud.geo, str(work.debris_table))
     out_rows, ke_lut = _rated_rows(work, rows, cloud.meta, classes, categories, cases, model, flight_distance_m)
     instance = np.asarray(cloud.points["instance"]).astype(np.int64)
     if instance.max(initial=-1) > max((r["id"] for r in rows), default=0):
@@ -185,14 +198,17 @@ def rate_workdir(outdir: str | os.PathLike[str], classes: ClassTable, categories
                        "flight_distance_m": flight_distance_m}  # fmt: skip
     columns = list(MEASURE_COLUMNS) + [f"{case.key}_J" for case in cases] + ["flies_from_cat", "u_flight_mps"]
     risk_cloud.meta[RISK_DIGEST] = table_digest(columns, out_rows)  # the table follows this cloud
-    # Heatmaps of another wind or an earlier table would show in the report as this run's.
+    # Heatmaps of another wind or an earlier table would show in the report (or a GIS) as this run's.
     for stale in work.heatmaps():
         stale.unlink()
+    work.heatmap_geotiff.unlink(missing_ok=True)
     write_ply(work.risk, risk_cloud)
     write_table(work.debris_table, columns, out_rows)
     # The heatmaps come last: an interruption leaves the new pair without them, never old ones beside it.
     if heatmaps:
-        _write_heatmaps(work, cloud, rows, cases, per_point, model)
+        backdrop = _write_heatmaps(work, cloud, rows, cases, per_point, model)
+        if pcrs is not None and is_georeferenced(cloud.geo):
+            _write_geotiff(work, cloud, cases, per_point, model, flight_distance_m, backdrop.cell, pcrs)
     return out_rows
 
 
@@ -232,8 +248,9 @@ def _rated_rows(work: WorkDir, rows: list[dict], meta: dict, classes: ClassTable
 
 
 def _write_heatmaps(work: WorkDir, cloud: PointCloud, rows: list[dict], cases: list[WindCase],
-                    per_point: dict[str, np.ndarray], model: str) -> None:  # fmt: skip
-    """One heatmap per case (heatmap_cat<N>.png, or heatmap_ke.png for a speed given), on one shared scale."""
+                    per_point: dict[str, np.ndarray], model: str) -> Backdrop:  # fmt: skip
+    """One heatmap per case (heatmap_cat<N>.png, or heatmap_ke.png for a speed given), on one shared scale;
+    returns the site's backdrop they share (its cell is the GeoTIFF's)."""
     xyz = cloud.xyz
     rgb = None
     if all(cloud.has(c) for c in ("red", "green", "blue")):
@@ -245,6 +262,29 @@ def _write_heatmaps(work: WorkDir, cloud: PointCloud, rows: list[dict], cases: l
         path = work.heatmap(case.category) if case.category is not None else work.heatmap_ke
         render_heatmap(path, xyz, rgb, per_point[case.key], value_range, f"{case.label}, {model} model", labels,
                        backdrop)  # fmt: skip
+    return backdrop
+
+
+def _write_geotiff(work: WorkDir, cloud: PointCloud, cases: list[WindCase], per_point: dict[str, np.ndarray],
+                   model: str, flight_distance_m: float, cell_m: float, crs: pyproj.CRS) -> None:  # fmt: skip
+    """heatmaps.tif: the PNGs' energies, one band per case named by its key (ke_cat1 .. ke_cat5, or ke), J
+    per cell, on a grid north-up in `crs` with the PNGs' cell size (stages/heatmap.py)."""
+    from ..geo.crs import linear_unit
+
+    xy = to_output_crs(cloud.geo, cloud.xyz, crs, str(work.measured))[:, :2]
+    if not np.isfinite(xy).all():
+        raise InputError(f"{work.measured}: some points cannot be converted to {crs.name} (is the site inside "
+                         "the CRS's area?)")  # fmt: skip
+    unit_name, metres_per_unit = linear_unit(crs)
+    raster = energy_raster(xy, {case.key: per_point[case.key] for case in cases}, cell_m / metres_per_unit)
+    tags = {
+        "stage": "risk", "risk_model": model, "flight_distance_m": f"{flight_distance_m:g}",
+        "crs": crs_name(crs), "cell_size": f"{raster.cell:.6g} {unit_name}",
+        "value": "per cell, the largest kinetic energy of the debris points in it (J); 0: surveyed, nothing "
+        "that flies; nodata: no point",
+        **{f"wind_{case.key}_mps": f"{case.speed_mps:.3f}" for case in cases},
+    }  # fmt: skip
+    write_energy_geotiff(work.heatmap_geotiff, raster, crs, tags)
 
 
 def ranking_lines(rows: list[dict], cases: list[WindCase], model: str) -> list[str]:

@@ -4,7 +4,9 @@ Both sides are brought into the site's local frame through their geographic orig
 through the similarity of its camera centres onto the true ones: the run is fitted to noisy GPS, so
 its frame can be a metre off and about 1 % off in scale, which is the georeferencing's error and
 not the measuring's. Objects match by class and plan distance (nearest first, within `match_m`),
-3D labels by the nearest true point within 10 cm. The scale error is that similarity's.
+3D labels by the nearest true point within 10 cm. The scale error is that similarity's. Each matched
+object's `map_distance_m` is the same comparison from debris.csv's latitude and longitude: how far from
+the truth the table puts it on the map once the GPS's error (the similarity) is taken out.
 
 The ranking compares the action list (the report's order: the weakest category that moves an
 object first, then its energy at category 3) with the list the true objects would give, run
@@ -28,14 +30,39 @@ from ..io.debris_table import is_unclassified, read_table_for
 from ..io.plyio import GeoOrigin, read_ply
 from ..io.tables import ClassTable, load_categories, load_classes
 from ..pipeline.workdir import WorkDir
+from ..stages.export import is_georeferenced, local_to_lonlat
 from ..stages.risk import flies_from_category, kinetic_energy, missile_of, urgency
 
 
 def _to_site(points: np.ndarray, run_geo: GeoOrigin | None, site_geo: GeoOrigin, where: str) -> np.ndarray:
-    if run_geo is None:
+    """The run's local points in the site's east-north-up frame, through WGS84 (either form of origin)."""
+    if not is_georeferenced(run_geo):
         raise InputError(f"{where}: no geographic origin; cannot compare with the site's truth")
-    lat, lon, h = LocalFrame.from_geo_origin(run_geo).geodetic_from_enu(points)
+    lon, lat, h = local_to_lonlat(run_geo, points, where)
     return LocalFrame.from_geo_origin(site_geo).enu_from_geodetic(lat, lon, h)
+
+
+def _map_distances(objects: list[dict], rows: list[dict], true_objects: list[dict], run_geo: GeoOrigin | None,
+                   site_geo: GeoOrigin, sim: object | None, where: str) -> None:  # fmt: skip
+    """Each matched object's `map_distance_m`: from where debris.csv's latitude and longitude put it (in the
+    site's frame, through the camera similarity like the rest of the run) to its true position, in plan.
+    The table's own numbers, not its local x, y: what a GIS user of the table gets. Heights, which the
+    table does not give, are the run's (they move a point in plan by micrometres here)."""
+    by_id = {r["id"]: r for r in rows}
+    by_name = {o["name"]: o for o in true_objects}
+    located = [o for o in objects if by_id[o["id"]]["latitude"] is not None]
+    if not located:
+        return
+    chosen = [by_id[o["id"]] for o in located]
+    _, _, h = local_to_lonlat(run_geo, np.array([[r["x"], r["y"], r["z"]] for r in chosen]), where)
+    lat = np.array([r["latitude"] for r in chosen])
+    lon = np.array([r["longitude"] for r in chosen])
+    site = LocalFrame.from_geo_origin(site_geo).enu_from_geodetic(lat, lon, h)
+    if sim is not None:
+        site = sim.apply(site)
+    for obj, p in zip(located, site, strict=True):
+        true_xy = np.asarray(by_name[obj["truth"]]["pose"]["position_m"][:2], np.float64)
+        obj["map_distance_m"] = round(float(np.hypot(*(p[:2] - true_xy))), 4)
 
 
 def _camera_centres(model_dir: Path) -> dict[str, np.ndarray]:
@@ -133,6 +160,7 @@ def evaluate(workdir: str | os.PathLike[str], sitedir: str | os.PathLike[str], c
     if sim is not None and len(rows):
         run_site = sim.apply(run_site)
     objects, offsets, missed, false = _match_objects(true_objects, rows, run_site, match_m, sim)
+    _map_distances(objects, rows, true_objects, measured.geo, site_geo, sim, str(run_path))
 
     result: dict = {"objects": sorted(objects, key=lambda o: o["truth"]), "missed": missed, "false_objects": false,
                     "unclassified_objects": unclassified, **georef}  # fmt: skip
@@ -144,9 +172,11 @@ def evaluate(workdir: str | os.PathLike[str], sitedir: str | os.PathLike[str], c
         if ranking is not None:
             result["ranking"] = ranking
     errors = [abs(o["volume_error"]) for o in objects]
+    map_distances = [o["map_distance_m"] for o in objects if "map_distance_m" in o]
     result["summary"] = {"matched": len(objects), "missed": len(missed), "false": len(false),
                          "unclassified": len(unclassified),
                          "median_abs_volume_error": float(np.median(errors)) if errors else None,
+                         "max_map_distance_m": max(map_distances) if map_distances else None,
                          "stated_error": stated_error_coverage(objects)}  # fmt: skip
     with atomic_write(work.evaluation, "w") as handle:
         json.dump(result, handle, indent=2)
