@@ -1,4 +1,5 @@
-"""Import a debris-twin PLY as a vertex-only mesh with one named attribute per PLY property.
+"""Import a debris-twin PLY, LAS or LAZ as a vertex-only mesh with one named attribute per PLY property
+(a LAS file's class from its classification and its extra dimensions: the same attributes, io/cloudprep.py).
 
 Arrays go in through foreach_set (no per-point Python), coordinates stay local, and the geographic
 origin rides along as custom properties (Python floats in IDProperties are doubles, so nothing of
@@ -54,15 +55,20 @@ def import_cloud(
     categories_path: str | None = None,
     max_points: int | None = None,
 ) -> tuple[bpy.types.Object, list[str]]:
-    """Read a measured/risk PLY into a new object; returns it and the warnings. Raises InputError.
+    """Read a measured/risk PLY, or a LAS/LAZ (debris-twin export's or any classified one), into a new object;
+    returns it and the warnings. Raises InputError.
 
     `max_points`: draw at most this many, one per cube of a grid (cloudprep.thin; the object's
     dt_points_in_file and dt_thinned_to_m say so). None, as for the interactive import: every point."""
     path = Path(path)
-    cloud = plyio.read_ply(path)
+    classes = tables.load_classes(classes_path)
+    read_warnings: list[str] = []
+    if cloudprep.is_las(path):
+        cloud, read_warnings = cloudprep.read_las(path, classes)
+    else:
+        cloud = plyio.read_ply(path)
     in_file = len(cloud)
     cloud, thinned_to = cloudprep.thin(cloud, max_points or 0)
-    classes = tables.load_classes(classes_path)
     categories = tables.load_categories(categories_path)
     speeds = _category_speeds(categories, categories_path or "<built-in saffir_simpson.toml>")
     prep = cloudprep.prepare(cloud, str(path), classes)
@@ -119,7 +125,7 @@ def import_cloud(
     for k, speed in enumerate(speeds, start=1):
         values[f"Category {k} speed"] = speed
     nodes.add_modifier(obj, values)
-    return obj, prep.warnings
+    return obj, read_warnings + prep.warnings
 
 
 def is_cloud(obj: bpy.types.Object | None) -> bool:

@@ -132,14 +132,14 @@ def _report_error(op: bpy.types.Operator, exc: Exception) -> set[str]:
 
 
 class DEBRIS_TWIN_OT_import_cloud(bpy.types.Operator, ImportHelper):
-    """Import a debris-twin labelled, measured or risk PLY as a coloured point cloud"""
+    """Import a debris-twin labelled, measured or risk PLY, or its LAS/LAZ export, as a coloured point cloud"""
 
     bl_idname = "debris_twin.import_cloud"
     bl_label = "Import Debris Twin Cloud"
     bl_options = {"REGISTER", "UNDO", "PRESET"}
 
     filename_ext = ".ply"
-    filter_glob: StringProperty(default="*.ply", options={"HIDDEN"})
+    filter_glob: StringProperty(default="*.ply;*.las;*.laz", options={"HIDDEN"})
     shape: EnumProperty(name="Shape", items=SHAPE_ITEMS, default="DISC")
     radius: FloatProperty(name="Point radius", default=0.0, min=0.0, unit="LENGTH",
                           description="Radius of every drawn point; 0 sizes each by its local spacing")  # fmt: skip
@@ -386,7 +386,7 @@ class DEBRIS_TWIN_PT_panel(bpy.types.Panel):
 
 
 def menu_import(self: bpy.types.Menu, context: bpy.types.Context) -> None:
-    self.layout.operator(DEBRIS_TWIN_OT_import_cloud.bl_idname, text="Debris twin cloud (.ply)")
+    self.layout.operator(DEBRIS_TWIN_OT_import_cloud.bl_idname, text="Debris twin cloud (.ply, .las, .laz)")
 
 
 CLASSES = (

@@ -140,3 +140,83 @@ def test_a_site_without_debris_gives_an_empty_list_and_says_so(tmp_path):
     page = (out / "report.html").read_text()
     assert "No loose debris of the classes this tool knows" in page and "That is not a clearance" in page
     assert "0 loose objects found" in page
+
+
+def _measured_and_rated(tmp_path: Path, geo=None) -> Path:
+    from debris_twin.io.plyio import PointCloud, write_ply
+
+    cloud = read_ply(ROOT / "scenes" / "demo_labelled.ply")
+    if geo is not None:
+        cloud = PointCloud(cloud.points, geo, cloud.meta)
+    write_ply(tmp_path / "c.ply", cloud)
+    out = tmp_path / "out"
+    assert main(["measure", str(tmp_path / "c.ply"), "-o", str(out)]) == 0
+    assert main(["risk", str(out), "--no-heatmaps"]) == 0
+    return out
+
+
+def test_report_says_when_the_survey_was_flown(tmp_path):
+    """The photos' EXIF DateTimeOriginal: what reconstruct recorded, else the registered photos where they are."""
+    import json
+    from datetime import datetime
+
+    from PIL import Image
+
+    from debris_twin.io.exif import PhotoMeta, write_jpeg_with_exif
+
+    out = _measured_and_rated(tmp_path)
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    Image.new("RGB", (64, 64)).save(tmp_path / "plain.jpg")
+    for name, when in (("a.jpg", datetime(2024, 9, 12, 10, 1, 33)), ("b.jpg", datetime(2024, 9, 12, 10, 24, 5)),
+                       ("c.jpg", datetime(2024, 9, 14, 9, 0, 0))):  # fmt: skip
+        write_jpeg_with_exif(tmp_path / "plain.jpg", photos / name,
+                             PhotoMeta(25.76, -80.19, 40.0, 4.5, 6.3, 64, 64, time=when))  # fmt: skip
+
+    def head(recon: dict) -> str:
+        (out / "reconstruction.json").write_text(json.dumps(recon))
+        assert main(["report", str(out)]) == 0
+        return (out / "report.html").read_text().split("Survey date: ")[1].split(". Coordinate")[0]
+
+    assert head({"images_dir": str(photos), "registered": ["a.jpg", "b.jpg"]}) == \
+        "2024-09-12 (photos taken 10:01 to 10:24, camera clock)"  # fmt: skip
+    assert head({"images_dir": str(photos), "registered": ["a.jpg", "b.jpg", "c.jpg"]}) == "2024-09-12 to 2024-09-14"
+    assert head({"images_dir": str(tmp_path / "moved"), "registered": ["a.jpg"]}) == "unknown"
+    recorded = {"capture_times": {"first": "2024:09:12 10:01:33", "last": "2024:09:13 16:00:00"}}
+    assert head({**recorded, "images_dir": str(tmp_path / "moved")}) == "2024-09-12 to 2024-09-13"
+    (out / "reconstruction.json").unlink()
+    assert main(["report", str(out)]) == 0
+    page = (out / "report.html").read_text()
+    assert "Survey date: unknown." in page and "<td class='l'>survey date</td><td class='l'>unknown</td>" in page
+
+
+def test_report_names_a_projected_crs_and_gives_its_objects_lat_lon(tmp_path):
+    import pyproj
+
+    from debris_twin.io.debris_table import read_table
+    from debris_twin.io.plyio import GeoOrigin
+    from debris_twin.stages import report
+
+    offset = (581047.0, 2849543.0, 2.0)
+    out = _measured_and_rated(tmp_path, GeoOrigin.of_crs("EPSG:6346+5703", offset))
+    assert main(["report", str(out)]) == 0
+    page = (out / "report.html").read_text()
+    head = page.split("Coordinate system: ")[1].split("</p>")[0]
+    assert head.startswith("NAD83(2011) / UTM zone 17N + NAVD88 height (EPSG:6346+5703); latitudes and longitudes "
+                           "through ") and "good to about 2 m" in head  # fmt: skip
+    # Every object's latitude and longitude, as PROJ gives them from its NAD83(2011) / UTM position.
+    to_wgs84 = pyproj.Transformer.from_crs(6346, 4326, always_xy=True)
+    rows = read_table(out / "debris.csv")
+    for r in rows[:3]:
+        lon, lat = to_wgs84.transform(offset[0] + r["x"], offset[1] + r["y"])
+        assert re.search(rf"<td>{r['id']}</td>.*?<td class='l'>{lat:.6f}, {lon:.6f}</td>", page), r["id"]
+        # from the table's own columns where it has them, else from the cloud's origin: the same
+        bare = {k: v for k, v in r.items() if k not in ("latitude", "longitude")}
+        assert report._lat_lons(GeoOrigin.of_crs("EPSG:6346+5703", offset), [bare]) == [f"{lat:.6f}, {lon:.6f}"]
+    assert "6346" in page.split("geographic origin (as in the files)")[1]
+    # The demo's own WGS84 origin is named as such, and a cloud without one says so.
+    wgs84 = report._crs_text(GeoOrigin(lat=25.7617, lon=-80.1918, alt=2.0))
+    assert wgs84.startswith("WGS 84 (EPSG:4326)") and "25.761700, -80.191800" in wgs84
+    assert report._crs_text(None).startswith("none")
+    assert report._crs_text(GeoOrigin.of_crs("EPSG:2236", (920000.0, 512000.0, 10.0))).startswith(
+        "NAD83 / Florida East (ftUS) (EPSG:2236), in US survey feet")  # fmt: skip

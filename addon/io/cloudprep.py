@@ -1,4 +1,5 @@
-"""Turn a debris-twin PointCloud into arrays ready for Blender attributes; numpy only, no bpy.
+"""Turn a debris-twin PointCloud into arrays ready for Blender attributes; numpy only, no bpy. A LAS/LAZ
+cloud (a debris-twin export, or any LAS with classes) becomes the same PointCloud first (read_las).
 
 Blender stores positions and float attributes as float32 and integers as int32. Every PLY property
 maps to the narrowest Blender type that holds its values exactly; where none does (float64 other
@@ -8,12 +9,16 @@ than x, y, z, or uint32 above 2**31 - 1) the value is rounded and the import say
 from __future__ import annotations
 
 import math
+import os
+import re
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
 from ...core.errors import InputError
-from ...core.io.plyio import PointCloud
+from ...core.geo.crs import US_SURVEY_FOOT_M, WGS84_GEOGRAPHIC
+from ...core.io.plyio import GeoOrigin, PointCloud, make_points
 from ...core.io.tables import ClassTable
 from . import scales
 
@@ -267,3 +272,254 @@ def prepare(cloud: PointCloud, where: str, classes: ClassTable) -> Prepared:
 def missing_for_mode(names: tuple[str, ...] | list[str], mode: str) -> list[str]:
     """The per-point properties a colouring mode needs that a cloud lacks."""
     return [n for n in scales.MODE_NEEDS[mode] if n not in names]
+
+
+# --- LAS and LAZ ----------------------------------------------------------------------------------
+#
+# A debris-twin export (stages/export.py) holds the class as its ASPRS code (ground 2, other background 1,
+# a debris class at the table's asprs_code), and instance, confidence, volume, ke_cat1..5 and n_views as
+# extra bytes: read back, they are the PLY's properties, values and types. Blender's Python has no
+# pyproj, so the CRS is read from the file's WKT (or GeoTIFF keys) here, without it: the horizontal EPSG
+# code and the units, which is all the local frame needs (GeoOrigin.of_crs's origin, as lasio.py gives).
+
+LAS_SUFFIXES = (".las", ".laz")
+_GEOKEY_PROJECTED, _GEOKEY_GEOGRAPHIC, _GEOKEY_LINEAR_UNIT = 3072, 2048, 3076
+_GEOKEY_VERTICAL, _GEOKEY_VERTICAL_UNIT = 4096, 4099
+_GEOTIFF_UNITS_M = {9001: 1.0, 9002: 0.3048, 9003: 1200.0 / 3937.0}  # metre, foot, US survey foot
+
+
+def is_las(path: str | os.PathLike[str]) -> bool:
+    return Path(path).suffix.lower() in LAS_SUFFIXES
+
+
+@dataclass
+class _Wkt:
+    keyword: str
+    args: list  # str (quoted or bare) and _Wkt nodes
+
+    def children(self, *keywords: str) -> list[_Wkt]:
+        return [a for a in self.args if isinstance(a, _Wkt) and a.keyword in keywords]
+
+    def epsg(self) -> int | None:
+        for node in self.children("AUTHORITY", "ID"):
+            if len(node.args) >= 2 and str(node.args[0]).upper() == "EPSG":
+                try:
+                    return int(float(node.args[1]))
+                except ValueError:
+                    return None
+        return None
+
+    def unit_m(self) -> float | None:
+        """Metres per unit of this CRS's axes: its own UNIT / LENGTHUNIT (WKT1, WKT2 with one for all
+        axes), else its first axis's (WKT2)."""
+        for node in self.children("UNIT", "LENGTHUNIT") or [u for a in self.children("AXIS")
+                                                              for u in a.children("UNIT", "LENGTHUNIT")]:
+            try:
+                factor = float(node.args[1])
+            except (IndexError, ValueError):
+                continue
+            return US_SURVEY_FOOT_M if math.isclose(factor, US_SURVEY_FOOT_M, rel_tol=1e-12) else factor
+        return None
+
+
+_WKT_TOKEN = re.compile(r'\s*(?:("(?:[^"]|"")*")|([\[(])|([\])])|(,)|([^\s\[\]()",]+))')
+
+
+def _parse_wkt(text: str) -> _Wkt:
+    """WKT1 or WKT2 as a tree of keyword[args]; ValueError when it is not one."""
+    tokens = []
+    pos = 0
+    text = text.strip("\0 \n\r\t")
+    while pos < len(text):
+        m = _WKT_TOKEN.match(text, pos)
+        if not m or m.end() == pos:
+            if text[pos:].strip() == "":
+                break
+            raise ValueError(f"unexpected {text[pos:pos + 10]!r}")
+        pos = m.end()
+        quoted, opening, closing, comma, word = m.groups()
+        tokens.append(("s", quoted[1:-1].replace('""', '"')) if quoted else ("[", None) if opening else
+                      ("]", None) if closing else (",", None) if comma else ("w", word))  # fmt: skip
+    index = 0
+
+    def node() -> _Wkt:
+        nonlocal index
+        kind, keyword = tokens[index]
+        if kind != "w" or index + 1 >= len(tokens) or tokens[index + 1][0] != "[":
+            raise ValueError("a WKT node is a keyword and its bracketed arguments")
+        index += 2
+        args: list = []
+        while index < len(tokens) and tokens[index][0] != "]":
+            kind, value = tokens[index]
+            if kind == ",":
+                index += 1
+            elif kind == "w" and index + 1 < len(tokens) and tokens[index + 1][0] == "[":
+                args.append(node())
+            else:
+                args.append(value)
+                index += 1
+        if index >= len(tokens):
+            raise ValueError("unbalanced brackets")
+        index += 1
+        return _Wkt(keyword.upper(), args)
+
+    return node()
+
+
+@dataclass(frozen=True)
+class LasCrs:
+    """What the local frame needs of a LAS file's CRS, read without pyproj."""
+
+    horizontal_epsg: int | None
+    vertical_epsg: int | None
+    geographic: bool
+    unit_m: float  # metres per horizontal unit (1 for a geographic CRS's heights in metres)
+    vertical_unit_m: float
+    text: str | None  # the CRS as GeoOrigin.crs keeps it where "epsg" does not say it all
+    name: str
+
+
+_PROJECTED = ("PROJCS", "PROJCRS", "PROJECTEDCRS")
+_GEOGRAPHIC = ("GEOGCS", "GEOGCRS", "GEOGRAPHICCRS", "GEODCRS", "GEODETICCRS")
+_VERTICAL = ("VERT_CS", "VERTCRS", "VERTICALCRS")
+_COMPOUND = ("COMPD_CS", "COMPOUNDCRS")
+
+
+def _las_vlrs(las: object) -> list:
+    header = las.header  # type: ignore[attr-defined]
+    return list(header.vlrs or []) + list(getattr(header, "evlrs", None) or [])
+
+
+def crs_of_wkt(wkt: str) -> LasCrs | None:
+    """The horizontal code, kind and units of a WKT1/WKT2 CRS (compound ones too); None for a local
+    (engineering) frame; ValueError for text that is no CRS."""
+    root = _parse_wkt(wkt)
+    parts = [p for p in root.args if isinstance(p, _Wkt)] if root.keyword in _COMPOUND else [root]
+    horizontal = next((p for p in parts if p.keyword in _PROJECTED + _GEOGRAPHIC), None)
+    vertical = next((p for p in parts if p.keyword in _VERTICAL), None)
+    if horizontal is None:
+        if root.keyword in ("LOCAL_CS", "ENGCRS", "ENGINEERINGCRS"):
+            return None
+        raise ValueError(f"no projected or geographic CRS in a {root.keyword}")
+    geographic = horizontal.keyword in _GEOGRAPHIC
+    unit = 1.0 if geographic else (horizontal.unit_m() or 1.0)
+    v_unit = vertical.unit_m() if vertical is not None else None
+    h_code, v_code = horizontal.epsg(), vertical.epsg() if vertical is not None else None
+    if vertical is not None and h_code is not None and v_code is not None:
+        text = f"EPSG:{h_code}+{v_code}"
+    elif vertical is None and h_code is not None:
+        text = None
+    else:
+        text = " ".join(wkt.strip("\0 \n\r\t").split())
+    name = str(root.args[0]) if root.args and isinstance(root.args[0], str) else root.keyword
+    return LasCrs(h_code, v_code, geographic, unit, v_unit or (1.0 if geographic else unit), text, name)
+
+
+def las_file_crs(las: object, where: str) -> tuple[LasCrs | None, list[str]]:
+    """The CRS a laspy LasData names (WKT VLR first, as lasio.py reads it, else GeoTIFF keys), and warnings."""
+    for vlr in _las_vlrs(las):
+        wkt = getattr(vlr, "string", None)
+        if isinstance(wkt, bytes):
+            wkt = wkt.decode("utf-8", errors="ignore")
+        if isinstance(wkt, str) and wkt.strip("\0 \n"):
+            try:
+                return crs_of_wkt(wkt), []
+            except (ValueError, IndexError) as exc:
+                raise InputError(f"{where}: unreadable WKT coordinate system ({exc})") from None
+    for vlr in _las_vlrs(las):
+        keys = getattr(vlr, "geo_keys", None)
+        if not keys:
+            continue
+        found = {k.id: k.value_offset for k in keys if k.tiff_tag_location == 0}
+        codes = [found.get(key) for key in (_GEOKEY_PROJECTED, _GEOKEY_GEOGRAPHIC)]
+        code = next((int(c) for c in codes if c is not None and 1024 <= c <= 32766), None)
+        if code is None:
+            continue
+        geographic = found.get(_GEOKEY_PROJECTED) != code
+        vertical = found.get(_GEOKEY_VERTICAL)
+        vertical = int(vertical) if vertical is not None and 1024 <= vertical <= 32766 else None
+        warnings = []
+        unit = 1.0 if geographic else _GEOTIFF_UNITS_M.get(found.get(_GEOKEY_LINEAR_UNIT, -1))
+        if unit is None:
+            unit = 1.0
+            warnings.append(f"the file names EPSG:{code} by GeoTIFF keys without its unit: coordinates taken as "
+                            "metres")  # fmt: skip
+        v_unit = _GEOTIFF_UNITS_M.get(found.get(_GEOKEY_VERTICAL_UNIT, -1), 1.0 if geographic else unit)
+        text = f"EPSG:{code}+{vertical}" if vertical is not None else None
+        return LasCrs(code, vertical, geographic, unit, v_unit, text, f"EPSG:{code}"), warnings
+    return None, []
+
+
+def _las_origin(xyz: np.ndarray, crs: LasCrs | None, where: str) -> tuple[np.ndarray, GeoOrigin | None, list[str]]:
+    """Local metres and the origin that places them, as lasio.las_to_cloud gives them: around a round offset
+    in the CRS's units for a projected CRS, east-north-up about a WGS84 origin for a geographic one."""
+    if crs is None:
+        return xyz, None, []
+    if not crs.geographic:
+        offset = np.round(xyz.mean(axis=0))
+        scale = np.array([crs.unit_m, crs.unit_m, crs.vertical_unit_m])
+        geo = GeoOrigin(epsg=crs.horizontal_epsg, offset=tuple(float(v) for v in offset), crs=crs.text)
+        if crs.horizontal_epsg is None and crs.text is None:
+            geo = None
+        return (xyz - offset) * scale, geo, []
+    from ...core.geo.georef import LocalFrame
+
+    lon, lat, h = xyz[:, 0], xyz[:, 1], xyz[:, 2] * crs.vertical_unit_m
+    if not (np.abs(lat) <= 90).all() or not (np.abs(lon) <= 360).all():
+        raise InputError(f"{where}: {crs.name} is geographic, but the coordinates are not longitudes and latitudes")
+    frame = LocalFrame.around(lat, lon, h)
+    warnings = []
+    if crs.horizontal_epsg != WGS84_GEOGRAPHIC:
+        warnings.append(f"{crs.name} is placed as WGS 84 longitude and latitude, without a datum shift (under 2 m "
+                        "for NAD83): the add-on has no pyproj")  # fmt: skip
+    return frame.enu_from_geodetic(lat, lon, h), frame.geo_origin, warnings
+
+
+def read_las(path: str | os.PathLike[str], classes: ClassTable) -> tuple[PointCloud, list[str]]:
+    """A LAS/LAZ cloud as the PointCloud its debris-twin PLY is: class from the classification (the class
+    table's asprs_code; ground and every other code: background), the extra dimensions under their names,
+    colour in 8 bits, local metres with the origin; and warnings. InputError naming the file."""
+    path = Path(path)
+    where = str(path)
+    try:
+        import laspy
+    except ImportError:
+        raise InputError(f"{where}: reading LAS/LAZ needs the laspy package, which the extension's wheels "
+                         "install (reinstall the extension)") from None  # fmt: skip
+    if path.suffix.lower() == ".laz" and not laspy.LazBackend.detect_available():
+        raise InputError(f"{where}: LAZ needs the lazrs package, which the extension bundles only for Linux x64, "
+                         "macOS and Windows x64 on Python 3.11 and 3.13; decompress it to LAS first (pdal "
+                         "translate in.laz out.las) or import the PLY")  # fmt: skip
+    if not path.is_file():
+        raise InputError(f"{where}: no such file")
+    try:
+        las = laspy.read(where)
+    except Exception as exc:  # laspy raises its own errors and plain ones for broken or compressed files
+        raise InputError(f"{where}: unreadable LAS/LAZ ({type(exc).__name__}: {exc})") from None
+    if len(las.points) == 0:
+        raise InputError(f"{where}: the cloud has no points")
+    crs, warnings = las_file_crs(las, where)
+    xyz = np.column_stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)]).astype(np.float64)
+    local, geo, placed = _las_origin(xyz, crs, where)
+    warnings += placed
+    names = set(las.point_format.dimension_names)
+    fields: dict[str, np.ndarray] = {}
+    if {"red", "green", "blue"} <= names:
+        rgb = [np.asarray(las[c]) for c in ("red", "green", "blue")]
+        shift = 8 if max(int(c.max()) for c in rgb) > 255 else 0  # 16-bit colour, or 8-bit values in it
+        fields.update({c: (a >> shift).astype(np.uint8) for c, a in zip(("red", "green", "blue"), rgb, strict=True)})
+    codes = np.asarray(las.classification).astype(np.int64)
+    lut = np.zeros(256, np.uint8)
+    for debris in classes.debris:
+        lut[debris.asprs_code] = debris.id
+    fields["class"] = lut[np.clip(codes, 0, 255)]
+    if classes.debris and not fields["class"].any():
+        listed = ", ".join(str(d.asprs_code) for d in classes.debris)
+        warnings.append(f"no point has a debris class's LAS code ({listed}): every point is background")
+    for name in las.point_format.extra_dimension_names:
+        values = np.asarray(las[name])
+        if values.ndim != 1:
+            warnings.append(f"extra dimension '{name}' is not one number per point; skipped")
+            continue
+        fields[name] = values
+    return PointCloud(make_points(local, **fields), geo, {}), warnings

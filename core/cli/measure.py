@@ -8,6 +8,7 @@ from pathlib import Path
 
 from ..io.plyio import read_ply
 from ..io.tables import load_classes
+from ..io.units import SYSTEMS
 from ..pipeline.workdir import WorkDir
 from ..stages.measure import MeasureParams, measure_cloud, print_table, summary_line, write_outputs
 
@@ -34,6 +35,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="one sigma of the cloud's scale, e.g. 0.005 for 0.5 %%, for the stated volume errors "
                    "(default: the reconstruction's fit, from the cloud's metadata)")  # fmt: skip
     p.add_argument("--classes", type=Path, default=None, metavar="FILE", help="class table TOML (default: built-in)")
+    p.add_argument("--units", choices=SYSTEMS, default="si",
+                   help=f"units of the printed table: si (m, kg) or us (ft, lb); {WorkDir.DEBRIS_TABLE} stays SI "
+                   "(default %(default)s)")  # fmt: skip
     p.set_defaults(func=run)
 
 
@@ -48,6 +52,6 @@ def run(args: argparse.Namespace) -> int:
     for warning in result.warnings:
         print(f"debris-twin measure: warning: {warning}", file=sys.stderr)
     print(summary_line(result, len(cloud)))
-    print_table(result)
+    print_table(result, units=args.units)
     print(f"wrote {work.debris_table} and {work.measured}")
     return 0

@@ -7,6 +7,7 @@ import argparse
 from pathlib import Path
 
 from ..io.tables import load_categories, load_classes
+from ..io.units import SYSTEMS
 from ..pipeline.workdir import WorkDir
 from ..stages.export import parse_output_crs
 from ..stages.risk import DEFAULT_FLIGHT_DISTANCE_M, MODELS, ranking_lines, rate_workdir, wind_cases
@@ -32,6 +33,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help=f"projected CRS of {WorkDir.HEATMAP_GEOTIFF}: EPSG:6346, EPSG:2236, WKT or a PROJ string "
                    f"(default: the one {WorkDir.DEBRIS_TABLE}'s easting and northing are in)")  # fmt: skip
     p.add_argument("--classes", type=Path, default=None, metavar="FILE", help="class table TOML (default: built-in)")
+    p.add_argument("--units", choices=SYSTEMS, default="si",
+                   help=f"units of the printed ranking: si (kg, m/s, kJ) or us (lb, mph, ft-lbf); "
+                   f"{WorkDir.DEBRIS_TABLE} stays SI (default %(default)s)")  # fmt: skip
     p.add_argument("--no-heatmaps", action="store_true",
                    help=f"skip the heatmaps (the PNGs and {WorkDir.HEATMAP_GEOTIFF})")  # fmt: skip
     p.set_defaults(func=run)
@@ -44,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
     crs = parse_output_crs(args.crs) if args.crs is not None else None  # refused before anything is read
     rows = rate_workdir(args.outdir, classes, categories, cases, args.model, args.flight_distance,
                         heatmaps=not args.no_heatmaps, crs=crs)  # fmt: skip
-    for line in ranking_lines(rows, cases, args.model):
+    for line in ranking_lines(rows, cases, args.model, units=args.units):
         print(line)
     work = WorkDir(args.outdir)
     if args.no_heatmaps:

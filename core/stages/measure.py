@@ -603,16 +603,24 @@ def summary_line(result: MeasureResult, n_points: int) -> str:
             f"{len(result.objects)} objects from {n_debris} of {n_points} points; base: {result.params.ground}")
 
 
-def print_table(result: MeasureResult, stream: TextIO | None = None) -> None:
-    """The objects as measure prints them: unclassified ones in brackets, with the first one's reason."""
+def print_table(result: MeasureResult, stream: TextIO | None = None, units: str = "si") -> None:
+    """The objects as measure prints them: unclassified ones in brackets, with the first one's reason; the
+    numbers in `units` (io/units.py: "si" or "us")."""
+    from ..io.units import Units
+
+    u = Units(units)
     stream = stream or sys.stdout
-    print(f"{'id':>3} {'class':<16} {'volume m3':>10} {'+-':>7} {'mass kg':>9} {'footprint m2':>12} "
-          f"{'height m':>8}  x, y (m)", file=stream)  # fmt: skip
+    footprint, height = f"footprint {u.label('area')}", f"height {u.label('length')}"
+    wf, wh = max(12, len(footprint)), max(8, len(height))
+    print(f"{'id':>3} {'class':<16} {'volume ' + u.label('volume'):>10} {'+-':>7} {'mass ' + u.label('mass'):>9} "
+          f"{footprint:>{wf}} {height:>{wh}}  x, y ({u.label('position')})", file=stream)  # fmt: skip
     for o in result.objects:
         name = f"({o.class_name})" if o.is_unclassified else o.class_name
-        mass = f"{'-':>9}" if o.is_unclassified else f"{o.mass_kg:>9.1f}"
-        print(f"{o.id:>3} {name:<16} {o.volume_m3:>10.3f} {o.volume_err_m3:>7.3f} {mass} "
-              f"{o.footprint_m2:>12.2f} {o.height_m:>8.2f}  {o.x:.1f}, {o.y:.1f}", file=stream)  # fmt: skip
+        mass = f"{'-':>9}" if o.is_unclassified else f"{u.value('mass', o.mass_kg):>9.1f}"
+        volume, error = u.value("volume", o.volume_m3), u.value("volume", o.volume_err_m3)
+        print(f"{o.id:>3} {name:<16} {volume:>10.3f} {error:>7.3f} {mass} "
+              f"{u.value('area', o.footprint_m2):>{wf}.2f} {u.value('length', o.height_m):>{wh}.2f}  "
+              f"{u.num('position', o.x)}, {u.num('position', o.y)}", file=stream)  # fmt: skip
     unclassified = [o for o in result.objects if o.is_unclassified]
     if unclassified:
         print(f"in brackets: {len(unclassified)} unclassified (not ranked), the first: #{unclassified[0].id} "

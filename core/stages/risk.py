@@ -287,16 +287,23 @@ def _write_geotiff(work: WorkDir, cloud: PointCloud, cases: list[WindCase], per_
     write_energy_geotiff(work.heatmap_geotiff, raster, crs, tags)
 
 
-def ranking_lines(rows: list[dict], cases: list[WindCase], model: str) -> list[str]:
-    """risk's console table: the rated objects by their energy at the middle case, largest first (kJ)."""
+def ranking_lines(rows: list[dict], cases: list[WindCase], model: str, units: str = "si") -> list[str]:
+    """risk's console table: the rated objects by their energy at the middle case, largest first; kg, m/s and
+    kJ, or with units="us" lb, mph and ft-lbf (io/units.py)."""
+    from ..io.units import Units
+
+    u = Units(units)
     key = cases[len(cases) // 2].key
     ranked = sorted((r for r in rows if not is_unclassified(r)), key=lambda r: -r[f"{key}_J"])
     header = " ".join(f"{case.key.replace('ke_', ''):>10}" for case in cases)
+    energy = "ft-lbf" if u.us else "kJ"
     lines = [f"risk model: {model}; ranked by KE at {cases[len(cases) // 2].label}",
-             f"{'rank':>4} {'id':>3} {'class':<16} {'mass kg':>9} {'U_f m/s':>8} {'flies':>5} {header}  (KE in kJ)"]
+             f"{'rank':>4} {'id':>3} {'class':<16} {'mass ' + u.label('mass'):>9} {'U_f ' + u.label('speed'):>8} "
+             f"{'flies':>5} {header}  (KE in {energy})"]  # fmt: skip
     for rank, r in enumerate(ranked, start=1):
-        energies = " ".join(f"{r[f'{case.key}_J'] / 1000:>10.2f}" for case in cases)
+        joules = [r[f"{case.key}_J"] for case in cases]
+        energies = " ".join(f"{u.value('energy', j):>10,.0f}" if u.us else f"{j / 1000:>10.2f}" for j in joules)
         flies = r["flies_from_cat"] or "-"
-        lines.append(f"{rank:>4} {r['id']:>3} {r['class']:<16} {r['mass_kg']:>9.1f} {r['u_flight_mps']:>8.1f} "
-                     f"{flies!s:>5} {energies}")  # fmt: skip
+        lines.append(f"{rank:>4} {r['id']:>3} {r['class']:<16} {u.value('mass', r['mass_kg']):>9.1f} "
+                     f"{u.value('speed', r['u_flight_mps']):>8.1f} {flies!s:>5} {energies}")  # fmt: skip
     return lines
