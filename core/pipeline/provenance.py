@@ -43,7 +43,8 @@ def file_digest(path: str | os.PathLike[str], cache: dict | None = None) -> str:
     info = path.stat()
     where = str(path.resolve())
     known = cache.get(where) if cache is not None else None
-    if known and known[0] == info.st_size and known[1] == info.st_mtime_ns:
+    # (A digest of another length is an older run.json's, cut short: made again, whole.)
+    if known and known[0] == info.st_size and known[1] == info.st_mtime_ns and len(str(known[2])) == 64:
         return str(known[2])
     h = hashlib.sha256()  # hardware-accelerated here: 3x blake2b
     with open(path, "rb") as handle:
