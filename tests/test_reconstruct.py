@@ -537,8 +537,10 @@ def test_bad_sidecars(tmp_path, capsys):
     d = tmp_path / "images"
     d.mkdir()
     geo = tmp_path / "geo.txt"
-    geo.write_text("EPSG:3857\nDJI_0019.JPG 1 2 3\n")
-    _fails(capsys, ["reconstruct", str(d), "-o", str(tmp_path / "w"), "--geo", str(geo)], "EPSG:3857 is not supported")
+    # Any projected or geographic CRS is read (pyproj); a height datum alone places nothing.
+    geo.write_text("EPSG:5703\nDJI_0019.JPG 1 2 3\n")
+    _fails(capsys, ["reconstruct", str(d), "-o", str(tmp_path / "w"), "--geo", str(geo)],
+           "'EPSG:5703' is a vertical CRS only")  # fmt: skip
     gcp = tmp_path / "gcp.txt"
     gcp.write_text("EPSG:4326\n-91.99 46.84 150 10 20\n")
     _fails(capsys, ["reconstruct", str(d), "-o", str(tmp_path / "w"), "--gcp", str(gcp)], "expected 'geo_x geo_y")
