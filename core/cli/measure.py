@@ -10,6 +10,7 @@ from ..io.plyio import read_ply
 from ..io.tables import load_classes
 from ..io.units import SYSTEMS
 from ..pipeline.workdir import WorkDir
+from ..stages.export import parse_output_crs
 from ..stages.measure import MeasureParams, measure_cloud, print_table, summary_line, write_outputs
 
 
@@ -35,6 +36,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="one sigma of the cloud's scale, e.g. 0.005 for 0.5 %%, for the stated volume errors "
                    "(default: the reconstruction's fit, from the cloud's metadata)")  # fmt: skip
     p.add_argument("--classes", type=Path, default=None, metavar="FILE", help="class table TOML (default: built-in)")
+    p.add_argument("--crs", default=None, metavar="CRS",
+                   help=f"projected CRS of {WorkDir.DEBRIS_TABLE}'s easting and northing, which risk and export then "
+                   "follow: EPSG:6346, EPSG:2236, EPSG:6346+5703, WKT or a PROJ string (default: the cloud's own "
+                   "projected CRS, else the UTM zone of the site)")  # fmt: skip
     p.add_argument("--units", choices=SYSTEMS, default="si",
                    help=f"units of the printed table: si (m, kg) or us (ft, lb); {WorkDir.DEBRIS_TABLE} stays SI "
                    "(default %(default)s)")  # fmt: skip
@@ -42,13 +47,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    crs = parse_output_crs(args.crs) if args.crs is not None else None  # refused before the cloud is read
     classes = load_classes(args.classes)
     params = MeasureParams(grid_size=args.grid_size, ground=args.ground, outline_sigma_m=args.outline_sigma,
                            scale_sigma=args.scale_sigma)
     cloud = read_ply(args.cloud)
     result = measure_cloud(cloud, classes, params, where=str(args.cloud), progress=True)
     # Everything is computed before anything is written: a bad input leaves OUTDIR as it was.
-    work = write_outputs(args.outdir, cloud, result)
+    work = write_outputs(args.outdir, cloud, result, crs)
     for warning in result.warnings:
         print(f"debris-twin measure: warning: {warning}", file=sys.stderr)
     print(summary_line(result, len(cloud)))

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from ..io.units import SYSTEMS
 from ..pipeline import runner
 
 
@@ -65,4 +66,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="the network's long side, passed to segment as --size; auto (default): the one at which "
                    "a network pixel covers the ground the model's volume calibration was fitted at, from the "
                    "reconstruction's ground sample; model: the model's own input size")  # fmt: skip
+    p.add_argument("--crs", default=None, metavar="CRS",
+                   help="projected CRS of the outputs (debris table's easting and northing, LAS, GeoTIFF "
+                   "heatmaps), passed to measure and export: EPSG:6346, EPSG:2236, EPSG:6346+5703, WKT or a "
+                   "PROJ string (default: the UTM zone of the site)")  # fmt: skip
+    p.add_argument("--units", choices=SYSTEMS, default="si",
+                   help="units of the report: si (m, kg, m/s, J) or us (ft, lb, mph, ft-lbf); every file stays "
+                   "SI (default %(default)s)")  # fmt: skip
     p.set_defaults(func=runner.run)

@@ -47,7 +47,8 @@ OUTPUTS: dict[str, Callable[[Path, Path], list[Path]]] = {
     "segment": lambda work, masks: [masks],
     "project": lambda work, masks: [WorkDir(work).labelled],
     "measure": lambda work, masks: [WorkDir(work).measured],
-    "risk": lambda work, masks: [WorkDir(work).risk, WorkDir(work).debris_table],
+    "risk": lambda work, masks: [WorkDir(work).risk, WorkDir(work).debris_table, *WorkDir(work).heatmaps(),
+                                 *WorkDir(work).root.glob(WorkDir.HEATMAP_GEOTIFF)],
     "render": lambda work, masks: [WorkDir(work).renders],
     "export": lambda work, masks: [WorkDir(work).site_cloud, WorkDir(work).objects_geojson],
     "report": lambda work, masks: [WorkDir(work).report],
@@ -169,6 +170,10 @@ def run(args: argparse.Namespace) -> int:
         from ..stages.risk import wind_cases
 
         wind_cases(args.wind, load_categories())  # refused now, not after hours of reconstruction
+    if args.crs is not None:
+        from ..stages.export import parse_output_crs
+
+        parse_output_crs(args.crs)  # the same
     args.workdir.mkdir(parents=True, exist_ok=True)
     lock = _lock_workdir(args.workdir)
     stderr = sys.stderr
@@ -243,19 +248,21 @@ Stage = tuple[str, list[str] | None, list[Path]]  # name, command (None: not run
 
 def _stages(args: argparse.Namespace, work: WorkDir, model: Path, masks: Path, reconstruct: list[str]) -> list[Stage]:
     segment_size = ["--size", str(args.segment_size)] if isinstance(args.segment_size, int) else []
+    crs = ["--crs", args.crs] if args.crs is not None else []
     return [
         ("reconstruct", reconstruct, [args.images] + [p for p in (args.geo, args.gcp) if p is not None]),
         ("segment", None if args.truth_labels else ["segment", str(args.images), "-o", str(masks), "--model",
                                                      str(model)] + segment_size, [args.images, model]),  # fmt: skip
         ("project", ["project", str(work.fused), "--model", str(work.sparse), "--labels", str(masks), "-o",
                      str(work.labelled)], [work.fused, masks]),  # fmt: skip
-        ("measure", ["measure", str(work.labelled), "-o", str(work.root)], [work.labelled]),
+        ("measure", ["measure", str(work.labelled), "-o", str(work.root)] + crs, [work.labelled]),
         ("risk", ["risk", str(work.root), "--model", args.risk_model] + (["--wind", args.wind] if args.wind else []),
          [work.measured]),  # fmt: skip
         ("render", [sys.executable, "-m", RENDER_MODULE, str(work.risk), "-o", str(work.renders), "--resolution",
                     "960x600", "--samples", "4"] if args.render else None, [work.risk]),  # fmt: skip
-        ("export", ["export", str(work.root)], [work.risk]),
-        ("report", ["report", str(work.root)], [work.debris_table, work.renders]),
+        ("export", ["export", str(work.root)] + crs, [work.risk]),
+        # Only the report's command carries the units: the stages before it write SI files.
+        ("report", ["report", str(work.root), "--units", args.units], [work.debris_table, work.renders]),
     ]
 
 
@@ -355,7 +362,8 @@ def _run(args: argparse.Namespace, images: list[Path]) -> int:
             steps.forget(later)
         print(tag, flush=True)
         if _run_stage(name, command, tag, state, timings, memory):
-            steps.record(name, key, outputs, check_outputs=True)
+            # Listed again: which heatmaps risk writes is known once it has written them.
+            steps.record(name, key, OUTPUTS[name](work.root, masks), check_outputs=True)
         save_state()
     return _finish(args, images, work, state, timings, digests)
 
@@ -374,7 +382,8 @@ def _finish(args: argparse.Namespace, images: list[Path], work: WorkDir, state: 
         versions=versions,
         peak_memory_mib=round(_peak_mib(), 1),
         total_s=round(sum(timings.values()), 1),
-        input_checksums={p.name: file_digest(p, digests) for p in images},
+        # By the path below the images folder: photos of one name in two subfolders are two photos.
+        input_checksums={p.relative_to(args.images).as_posix(): file_digest(p, digests) for p in images},
         input_digests={k: v for k, v in digests.items() if Path(k).exists()},  # not files since moved away
     )
     with atomic_write(work.run_record, "w") as handle:

@@ -358,6 +358,9 @@ def _georef(run: _Run, stages: Stages, k_map: str, registered: list[str]) -> dic
     run.warnings.extend(georef.get("warnings", []))
     run.report["georef"] = {k: v for k, v in georef.items() if k != "warnings"}
     run.report["unscaled"] = bool(georef["unscaled"])
+    # When the survey was flown, for the report, also once the photos have moved (EXIF, camera clock).
+    times = sorted(t for t in (by_name[n].time for n in registered) if t)
+    run.report["capture_times"] = {"first": times[0], "last": times[-1]} if times else None
     run.save()
     if options.strict_georef and georef.get("untrusted_reason"):
         raise InputError(f"{untrusted_warning(georef['untrusted_reason'])} (refused: --strict-georef)")
