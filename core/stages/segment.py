@@ -16,7 +16,6 @@ with weights that fall to zero at tile edges, so labels away from seams equal a 
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
@@ -30,6 +29,7 @@ from ..errors import InputError
 from ..io.atomic import atomic_write
 from ..io.images import list_images  # the one listing of a survey's photos (also importable from here)
 from ..io.tables import ClassTable
+from ..pipeline.provenance import file_digest
 from ..pipeline.workdir import WorkDir
 
 METADATA_KEY = "debris_twin"
@@ -56,7 +56,7 @@ class Segmenter:
 
     @property
     def sha256(self) -> str:
-        return hashlib.sha256(self.path.read_bytes()).hexdigest()
+        return file_digest(self.path)
 
 
 def load_segmenter(path: str | os.PathLike[str], classes: ClassTable, threads: int | None = None) -> Segmenter:
@@ -329,7 +329,7 @@ def segment_folder(
         stem = PurePosixPath(name).with_suffix("").as_posix()  # the key of its mask, in made_from too
         mask_path = out_dir / f"{stem}.png"
         probs_path = out_dir / f"{stem}.npz"
-        digest = hashlib.sha1(path.read_bytes()).hexdigest()
+        digest = file_digest(path)  # run's rule of content digests (sha256; an older sha1 is made again)
         if made_from.get(stem) == digest and mask_path.is_file() and (not probs or probs_path.is_file()):
             reused += 1
             continue
