@@ -31,7 +31,7 @@ class ImageInfo:
     lat: float | None
     lon: float | None
     alt: float | None
-    sha1: str
+    digest: str  # sha256 of the file, as provenance.file_digest gives it
     focal_px: float | None = None  # from FocalLength and FocalPlaneXResolution (see focal_px_from_exif)
     time: str | None = None  # EXIF DateTimeOriginal ('YYYY:MM:DD HH:MM:SS', '.ff' with SubSecTimeOriginal)
 
@@ -177,7 +177,7 @@ def read_image_info(path: Path, name: str) -> ImageInfo:
     return ImageInfo(
         name=name, width=width, height=height, make=_clean(exif.get(271)), model=_clean(exif.get(272)),
         focal_mm=focal_mm, focal_35mm=_rational(sub.get(41989)),
-        lat=lat, lon=lon, alt=alt, sha1=hashlib.sha1(data).hexdigest(),
+        lat=lat, lon=lon, alt=alt, digest=hashlib.sha256(data).hexdigest(),
         focal_px=focal_px_from_exif(focal_mm, _rational(sub.get(41486)), sub.get(41488), sub.get(40962), width),
         time=_capture_time(sub),
     )  # fmt: skip

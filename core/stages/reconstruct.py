@@ -285,7 +285,7 @@ def _structure(run: _Run, stages: Stages) -> tuple[str, list[str]]:
                             "uncertain (use GCPs or oblique views)")  # fmt: skip
     k_feat, feat = stages.run(
         "features",
-        {"images": [(im.name, im.sha1) for im in images], "size": options.max_image_size,
+        {"images": [(im.name, im.digest) for im in images], "size": options.max_image_size,
          "features": options.max_features, "camera": options.camera_model, "priors": prior_pos,
          "mixed": run.mixed, "focal": focal},
         [db],
