@@ -9,9 +9,18 @@ from pathlib import Path
 from ..io.plyio import read_ply
 from ..io.tables import load_classes
 from ..io.units import SYSTEMS
+from ..pipeline.runwatch import PLAN_MEMORY_SHARE
 from ..pipeline.workdir import WorkDir
 from ..stages.export import parse_output_crs
-from ..stages.measure import MeasureParams, measure_cloud, print_table, summary_line, write_outputs
+from ..stages.measure import (
+    MEASURE_BYTES_PER_POINT,
+    MeasureParams,
+    measure_cloud,
+    print_table,
+    summary_line,
+    write_outputs,
+)
+from .run import gigabytes
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -43,6 +52,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--units", choices=SYSTEMS, default="si",
                    help=f"units of the printed table: si (m, kg) or us (ft, lb); {WorkDir.DEBRIS_TABLE} stays SI "
                    "(default %(default)s)")  # fmt: skip
+    p.add_argument("--memory", type=gigabytes, default=None, metavar="GB",
+                   help="memory measure may take: it holds the whole cloud (about "
+                   f"{MEASURE_BYTES_PER_POINT} bytes a point beside the cloud read), and a cloud that does not "
+                   f"fit is refused before the work (default: {100 * PLAN_MEMORY_SHARE:.0f} %% of this "
+                   "machine's)")  # fmt: skip
     p.set_defaults(func=run)
 
 
@@ -52,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
     params = MeasureParams(grid_size=args.grid_size, ground=args.ground, outline_sigma_m=args.outline_sigma,
                            scale_sigma=args.scale_sigma)
     cloud = read_ply(args.cloud)
-    result = measure_cloud(cloud, classes, params, where=str(args.cloud), progress=True)
+    result = measure_cloud(cloud, classes, params, where=str(args.cloud), progress=True, memory_gb=args.memory)
     # Everything is computed before anything is written: a bad input leaves OUTDIR as it was.
     work = write_outputs(args.outdir, cloud, result, crs)
     for warning in result.warnings:

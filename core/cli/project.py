@@ -7,7 +7,9 @@ import time
 from pathlib import Path
 
 from ..errors import InputError
+from ..pipeline.runwatch import PLAN_MEMORY_SHARE
 from ..stages.project import DEFAULT_DEPTH_TOL, OCCLUSION_MODES, project_files, summary_line
+from .run import gigabytes
 
 HELP = "give every point the class the images see at it, counting only views where it is visible"
 
@@ -48,6 +50,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="FRACTION",
         help=f"relative depth tolerance of the visibility test, before the slope term (default {DEFAULT_DEPTH_TOL})",
     )
+    parser.add_argument("--memory", type=gigabytes, default=None, metavar="GB",
+                        help="memory the projection may take; beyond it fewer views are worked on at once, and a "
+                        "cloud that does not fit one view at a time is refused (default: "
+                        f"{100 * PLAN_MEMORY_SHARE:.0f} %% of this machine's)")  # fmt: skip
     parser.set_defaults(func=run)
 
 
@@ -75,6 +81,7 @@ def run(args: argparse.Namespace) -> int:
         depth_tol=args.depth_tol,
         save_depth=args.save_depth,
         progress=True,
+        memory_gb=args.memory,
     )
     print(summary_line(projection, n_points, n_views, occlusion, time.perf_counter() - started, output))
     return 0

@@ -9,6 +9,7 @@ from pathlib import Path
 from ..pipeline.workdir import DenseWorkspace, WorkDir
 from ..stages.mvs import MvsOptions
 from ..stages.reconstruct import DENSE_MODES, MAPPERS, MATCHERS, ReconstructOptions
+from .run import gigabytes
 
 
 def scale_from_argument(parser: argparse.ArgumentParser) -> None:
@@ -47,6 +48,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--fusion-memory", type=float, default=None, metavar="GB",
                    help="memory fusion may take; beyond it the site is fused in tiles, each with the views that see "
                    "into it (default: 60 %% of this machine's)")  # fmt: skip
+    p.add_argument("--memory", type=gigabytes, default=None, metavar="GB",
+                   help="the memory the stage may plan for: fusion's share of it is --fusion-memory's default, as "
+                   "run --memory gives it")  # fmt: skip
     p.add_argument("--target-grid", type=float, default=d.target_grid, metavar="M",
                    help="measurement grid the dense cloud is made for (default %(default)s m)")  # fmt: skip
     p.add_argument("--geo", type=str, default=None, metavar="GEO_TXT",
@@ -85,7 +89,7 @@ def run_reconstruct(args: argparse.Namespace) -> int:
         geo=args.geo, gcp=args.gcp, scale_from=tuple(args.scale_from) if args.scale_from else None,
         gps_threshold=args.gps_threshold, camera_model=args.camera_model, refine_focal=args.refine_focal,
         allow_mixed_cameras=args.allow_mixed_cameras, seed=args.seed, workers=args.workers,
-        mvs_max_sources=args.mvs_sources, fusion_memory_gb=args.fusion_memory, strict_georef=args.strict_georef,
+        mvs_max_sources=args.mvs_sources, fusion_memory_gb=_fusion_memory(args), strict_georef=args.strict_georef,
     )  # fmt: skip
     result = reconstruct(args.images, args.workdir, options, progress=not args.no_progress, verbose=args.verbose)
     for warning in result.warnings:
@@ -93,3 +97,12 @@ def run_reconstruct(args: argparse.Namespace) -> int:
     for line in summary(result):
         print(line)
     return 0
+
+
+def _fusion_memory(args: argparse.Namespace) -> float | None:
+    """--fusion-memory, else fusion's share of --memory (as run gives it), else None: its share of the machine's."""
+    if args.fusion_memory is not None or args.memory is None:
+        return args.fusion_memory
+    from ..stages.fusion import FUSION_MEMORY_SHARE
+
+    return round(FUSION_MEMORY_SHARE * args.memory, 2)

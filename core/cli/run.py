@@ -58,7 +58,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "(default: 60 %% of this machine's)")  # fmt: skip
     p.add_argument("--memory", type=gigabytes, default=None, metavar="GB",
                    help="the memory the run may plan for, when the machine's is more than it may take (shared "
-                   "with other work): fusion's share of it is --fusion-memory's default")  # fmt: skip
+                   "with other work): fusion's share of it is --fusion-memory's default; passed to project and "
+                   "measure, which plan for all of it")  # fmt: skip
     p.add_argument("--mapper", choices=("incremental", "global"), default=None, help="passed to reconstruct")
     p.add_argument("--workers", type=int, default=None, metavar="N",
                    help="passed to reconstruct: processes for the CPU stereo (default: one per core)")  # fmt: skip

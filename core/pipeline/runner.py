@@ -249,13 +249,14 @@ Stage = tuple[str, list[str] | None, list[Path]]  # name, command (None: not run
 def _stages(args: argparse.Namespace, work: WorkDir, model: Path, masks: Path, reconstruct: list[str]) -> list[Stage]:
     segment_size = ["--size", str(args.segment_size)] if isinstance(args.segment_size, int) else []
     crs = ["--crs", args.crs] if args.crs is not None else []
+    memory = ["--memory", str(args.memory)] if args.memory is not None else []  # only when given: resume keys
     return [
         ("reconstruct", reconstruct, [args.images] + [p for p in (args.geo, args.gcp) if p is not None]),
         ("segment", None if args.truth_labels else ["segment", str(args.images), "-o", str(masks), "--model",
                                                      str(model)] + segment_size, [args.images, model]),  # fmt: skip
         ("project", ["project", str(work.fused), "--model", str(work.sparse), "--labels", str(masks), "-o",
-                     str(work.labelled)], [work.fused, masks]),  # fmt: skip
-        ("measure", ["measure", str(work.labelled), "-o", str(work.root)] + crs, [work.labelled]),
+                     str(work.labelled)] + memory, [work.fused, masks]),  # fmt: skip
+        ("measure", ["measure", str(work.labelled), "-o", str(work.root)] + crs + memory, [work.labelled]),
         ("risk", ["risk", str(work.root), "--model", args.risk_model] + (["--wind", args.wind] if args.wind else []),
          [work.measured]),  # fmt: skip
         ("render", [sys.executable, "-m", RENDER_MODULE, str(work.risk), "-o", str(work.renders), "--resolution",

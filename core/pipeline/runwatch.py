@@ -273,3 +273,19 @@ def line_progress_needed(stream: IO[str] | None = None) -> bool:
 
 __all__ = ["GB", "LineProgress", "MemoryWatch", "describe_exit", "line_progress_needed", "machine_memory",
            "renders_missing", "tree_rss"]
+
+
+PLAN_MEMORY_SHARE = 0.6  # of the machine's memory: what a stage plans for without --memory (fusion's share too)
+
+
+def memory_budget(memory_gb: float | None, share: float = PLAN_MEMORY_SHARE) -> float:
+    """The bytes a stage plans its work for: `memory_gb` (its --memory) when given, else `share` of this machine's
+    physical memory (project and measure; fusion takes the same share, stages/fusion.py)."""
+    if memory_gb is not None:
+        return float(memory_gb) * GB
+    try:
+        total = float(os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):  # no sysconf (Windows): /proc's figure, else no limit
+        machine = machine_memory()
+        total = machine[1] if machine else float("inf")
+    return share * total

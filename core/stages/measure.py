@@ -41,6 +41,11 @@ Steps, all on a grid of cell size GS in the ground-registered frame:
    to the global plane (flagged) when even that fails.
 5. Footprint cells without top points (occlusion gaps) take the top of the nearest measured cell.
 
+Memory: measure holds the whole cloud and per point its coordinates, class and cell (no streaming), about
+MEASURE_BYTES_PER_POINT bytes a point beside the cloud as read, and MEASURE_BYTES_PER_CELL a grid cell
+(measure_memory_estimate); over the budget (--memory GB, else the default share of the machine's) it is
+refused in one line naming --memory before the work on the grid, instead of being killed.
+
 Here: the objects, their records and measure's outputs; the steps' parts are by role in
 measure_ground.py (the grid, the ground and the surfaces over it: steps 1, 2 and 4, and what the cloud
 does not reach), measure_footprint.py (step 3) and measure_uncertainty.py (the stated errors).
@@ -89,6 +94,13 @@ if TYPE_CHECKING:
 
 TOP_HEIGHT_PERCENTILE = 90  # of an object's cell heights: its height for the plausibility check
 MIN_GRID_SPACINGS = 1.25  # the finest grid that still measures, in debris-point spacings (see measure_cloud)
+# Memory (measure_memory_estimate): measure holds the whole cloud and per point its local, levelled and
+# grid coordinates, class and cell (the floor, no streaming), and per cell the site's rasters. Fitted to
+# tracemalloc's peaks of measure_cloud at 0.16 M and 0.66 M points (tests/test_memory_plan.py,
+# scripts/bench_memory.py); the cloud as read (its PLY record per point) comes on top.
+MEASURE_BYTES_PER_POINT = 172
+MEASURE_BYTES_PER_CELL = 100
+MEASURE_BYTES_FIXED = 8 * 2**20  # the objects' windows and k-d tree queries of a small site
 
 
 @dataclass(frozen=True)
@@ -219,6 +231,30 @@ def validate_labelled(cloud: PointCloud, classes: ClassTable, where: str, grid_s
                              f"less (default {MeasureParams.grid_size:g})")  # fmt: skip
 
 
+def measure_memory_estimate(n_points: int, n_cells: float, cloud_bytes: float = 0.0) -> float:
+    """Peak bytes of measure for `n_points` points on a grid of `n_cells` cells, with the cloud as read
+    (`cloud_bytes`, its record per point) held beside it: MEASURE_BYTES_PER_POINT a point +
+    MEASURE_BYTES_PER_CELL a cell + MEASURE_BYTES_FIXED. It is the floor too: measure does not stream."""
+    return float(cloud_bytes + MEASURE_BYTES_PER_POINT * n_points + MEASURE_BYTES_PER_CELL * n_cells
+                 + MEASURE_BYTES_FIXED)  # fmt: skip
+
+
+def check_memory(n_points: int, n_cells: float, cloud_bytes: float, memory_gb: float | None, where: str) -> float:
+    """The estimate (measure_memory_estimate), or a one-line InputError naming --memory where it does not fit the
+    budget (`memory_gb`, else the default share of this machine's memory), instead of being killed later."""
+    from ..pipeline.runwatch import GB, memory_budget
+
+    budget = memory_budget(memory_gb)
+    estimate = measure_memory_estimate(n_points, n_cells, cloud_bytes)
+    if estimate > budget:
+        given = f"--memory {memory_gb:g}" if memory_gb is not None else "the default share of this machine's memory"
+        raise InputError(f"{where}: measure needs about {estimate / GB:.2f} GB for {n_points} points and "
+                         f"{n_cells / 1e6:.1f} M grid cells ({MEASURE_BYTES_PER_POINT} bytes a point, the cloud "
+                         f"held whole), more than the {budget / GB:.2f} GB of {given}; give more with --memory GB, "
+                         "thin the cloud or use a coarser --grid-size")  # fmt: skip
+    return estimate
+
+
 def coarsest_grid(classes: ClassTable) -> float | None:
     """The coarsest grid that still spans the thinnest unit of the table's debris classes (m)."""
     sections = [min(c.unit_width_m, c.unit_height_m) for c in classes.debris
@@ -304,8 +340,11 @@ def measure_cloud(
     params: MeasureParams | None = None,
     where: str = "cloud",
     progress: bool = False,
+    memory_gb: float | None = None,
 ) -> MeasureResult:
-    """Find each debris object and measure it. `where` names the input in error messages."""
+    """Find each debris object and measure it. `where` names the input in error messages. Refused in one line
+    before the work when measure_memory_estimate is over the budget (`memory_gb`, else the default share of
+    this machine's memory, pipeline/runwatch.memory_budget)."""
     from scipy import ndimage
 
     params = params or MeasureParams()
@@ -321,6 +360,9 @@ def measure_cloud(
     rot = plane.rotation_to_horizontal()
     q = (local - plane.point) @ rot.T
     _check_grid_fits(q, gs, where)
+    # Before the work on the grid: its cells as _Grid will make them.
+    check_memory(len(q), float(np.prod(np.floor(np.ptp(q[:, :2], axis=0) / gs) + 2)), cloud.points.nbytes, memory_gb,
+                 where)  # fmt: skip
     grid = _Grid(q, gs)
     square = np.ones((3, 3), bool)
 

@@ -38,6 +38,13 @@ confidence = the fused posterior of the label. Points seen by no view get class 
 A probability file holds one array (or one named 'probs') of the image's size; its channels are the
 class table's classes in id order, unless an array 'class_ids' names the class of each channel.
 
+Memory: project_memory_estimate models the peak (the cloud sorted into columns, its evidence, and per view
+being worked on the points its frustum holds); project_plan keeps the default threads and read-ahead where
+they fit the budget (--memory GB, else PLAN_MEMORY_SHARE of the machine's), else fewer threads, else one
+view at a time, which changes no label; where even that does not fit it refuses in one line naming --memory.
+Points are not cut into tiles of their own: OpenBLAS's float32 products differ in the last bit at the
+edges of the pieces, so tiled labels would not be the untiled ones bit for bit.
+
 Here: the visibility test and the fusion; project_inputs.py finds and checks what each view brings,
 project_geometry.py projects the cloud into a view and builds its z-buffer.
 """
@@ -60,6 +67,8 @@ from ..errors import InputError
 from ..io.cameras import View
 from ..io.plyio import PointCloud
 from ..io.tables import ClassTable, load_classes
+from ..pipeline.runwatch import GB as GIB
+from ..pipeline.runwatch import memory_budget
 from .mvs import default_workers
 from .project_geometry import _full_res, _save_depth, _TiledCloud, _zbuffer
 from .project_inputs import Source, _check_labels, _check_probs, _read_label_image, _read_probs, _Source, _view_depth
@@ -74,6 +83,15 @@ HARD_LABEL_P = 0.9
 PROB_FLOOR = 1e-4
 _MAX_LISTED = 10
 
+# Memory model (project_memory_estimate), bytes; fitted to tracemalloc's peaks of project_labels (numpy's
+# allocations) at 0.16 M and 0.66 M points, checked by tests/test_memory_plan.py and scripts/bench_memory.py.
+SORT_BYTES_PER_POINT = 70  # sorting the cloud into columns (_TiledCloud), the first peak
+HELD_BYTES_PER_POINT = 31  # then held to the end: the sorted float32 copy and order, view counts, the results
+FUSE_BYTES_PER_POINT = 45  # the last peak, each point's class from its evidence (+ 8 a class for probabilities)
+VIEW_BYTES_PER_POINT = 30  # one view being projected, per point its frustum's columns hold (select)
+RESULT_BYTES_PER_POINT = 16  # a projected view waiting to be added: index and class per point (label images)
+PIXEL_BYTES = 2  # a label image, read and decoded
+
 
 @dataclass
 class Projection:
@@ -87,6 +105,7 @@ class Projection:
     warnings: list[str] = field(default_factory=list)  # one line each
     patch_px: dict[str, int] = field(default_factory=dict)
     timings: dict[str, float] = field(default_factory=dict)
+    memory: dict = field(default_factory=dict)  # the plan: estimate, budget, views in flight (see project_plan)
 
 
 def point_spacing(xyz: np.ndarray, sample: int = 20000, seed: int = 0, tree=None) -> float:  # noqa: ANN001
@@ -117,6 +136,56 @@ def default_patch(focal_px: float, spacing_m: float, depth_m: float) -> int:
     return int(np.clip(round(PATCH_FACTOR * focal_px * spacing_m / depth_m), 1, MAX_PATCH))
 
 
+def project_memory_estimate(n_points: int, n_classes: int, view_points: int, view_pixels: int, workers: int,
+                            in_flight: int, log_mode: bool = False, prob_channels: int = 0,
+                            depth_maps: bool = False, save_depth: bool = False) -> float:  # fmt: skip
+    """Peak bytes of project_labels (beyond the points it is given, float64) for `n_points` points (N) and
+    `n_classes` classes (C), `workers` views projected at once out of `in_flight` read ahead, the largest
+    view's frustum holding `view_points` points (S) and its image `view_pixels` pixels (P). The largest of
+
+        sorting the cloud       SORT N
+        fusing the evidence     (HELD + 4 C + FUSE [+ 8 C with probabilities]) N
+        adding the views        (HELD + 4 C) N + workers (VIEW S + pixel P) + (in_flight + 1 - workers) R S
+
+    (the *_BYTES_PER_POINT constants; R = RESULT_BYTES_PER_POINT, 8 + 4 C with probabilities; pixel =
+    PIXEL_BYTES, + 2 a probability channel, + 4 with a depth map, + 12 to save one). With workers 0 it is
+    the floor of the views' phase: the cloud and its evidence alone."""
+    held = (HELD_BYTES_PER_POINT + 4 * n_classes) * n_points
+    fuse = held + (FUSE_BYTES_PER_POINT + (8 * n_classes if log_mode else 0)) * n_points
+    pixel = PIXEL_BYTES + 2 * prob_channels + (4 if depth_maps else 0) + (12 if save_depth else 0)
+    result = 8 + 4 * n_classes if log_mode else RESULT_BYTES_PER_POINT
+    adding = held
+    if workers > 0:
+        adding += workers * (VIEW_BYTES_PER_POINT * view_points + pixel * view_pixels)
+        adding += (in_flight + 1 - workers) * result * view_points
+    return float(max(SORT_BYTES_PER_POINT * n_points, fuse, adding))
+
+
+def project_plan(cloud: _TiledCloud, views: Sequence[View], n_classes: int, workers: int, budget: float,
+                 **kinds: bool | int) -> dict:  # fmt: skip
+    """How many views project works on at once: `workers` threads with twice as many views read ahead (the
+    default), else fewer threads, else one view at a time, the first that fits `budget` bytes by
+    project_memory_estimate (`kinds`: its log_mode, prob_channels, depth_maps and save_depth). The labels do
+    not depend on it. Returns workers, in_flight and estimate_bytes (over the budget: even one view does not
+    fit)."""
+    view_points = max((cloud.selected_count(v) for v in views), default=0)
+    view_pixels = max((v.camera.width * v.camera.height for v in views), default=0)
+    options = [(w, 2 * w) for w in range(workers, 0, -1)] + [(1, 1)]
+    for w, in_flight in options:
+        estimate = project_memory_estimate(len(cloud.order), n_classes, view_points, view_pixels, w, in_flight,
+                                           **kinds)  # type: ignore[arg-type]  # fmt: skip
+        if estimate <= budget:
+            break
+    return {"workers": w, "in_flight": in_flight, "estimate_bytes": estimate}
+
+
+def _refuse(n_points: int, estimate: float, budget: float, memory_gb: float | None) -> None:
+    given = f"--memory {memory_gb:g}" if memory_gb is not None else "the default share of this machine's memory"
+    raise InputError(f"project needs about {estimate / GIB:.2f} GB for {n_points} points even one view at a time, "
+                     f"more than the {budget / GIB:.2f} GB of {given}; give more with --memory GB, or thin the "
+                     "cloud")  # fmt: skip
+
+
 def _listing(names: Sequence[str]) -> str:
     shown = ", ".join(names[:_MAX_LISTED])
     return shown + (f" and {len(names) - _MAX_LISTED} more" if len(names) > _MAX_LISTED else "")
@@ -136,21 +205,39 @@ def project_labels(
     save_depth: str | os.PathLike[str] | None = None,
     progress: bool = False,
     workers: int | None = None,
+    memory_gb: float | None = None,
 ) -> Projection:
     """Fuse per-view labels (and probabilities) onto the (N, 3) points, each view counted where visible.
 
     `labels`, `probs` and `depthmaps` are directories with files keyed by image stem, or mappings
     stem -> array. See the module docstring for the visibility test, the fusion and the defaults.
     Views are read and projected in `workers` threads (default: one per core); the result does not
-    depend on their number.
+    depend on their number. `memory_gb`: what the projection may take (default PROJECT_MEMORY_SHARE of the
+    machine's); fewer views are worked on at once where the default number would not fit (project_plan).
     """
     t_start = time.perf_counter()
+    table = table if table is not None else load_classes()
+    budget = memory_budget(memory_gb)
+    n_classes = len(table.ids)
+    log_mode = probs is not None
+    floor = project_memory_estimate(len(xyz), n_classes, 0, 0, 0, 0, log_mode=log_mode)
+    if floor > budget:  # refused before the cloud is sorted, not killed half way
+        _refuse(len(xyz), floor, budget, memory_gb)
     setup, xyz = _setup(xyz, views, labels, table, probs, occlusion, depthmaps, patch, depth_tol, save_depth)
     n = len(xyz)
+    workers = max(1, min(workers or default_workers(), len(views)))
+    plan = project_plan(setup.cloud, views, setup.n_classes, workers, budget, log_mode=setup.log_mode,
+                        prob_channels=setup.n_classes if setup.prob_src else 0,
+                        depth_maps=setup.occlusion == "depthmaps", save_depth=setup.save_dir is not None)  # fmt: skip
+    if plan["estimate_bytes"] > budget:
+        _refuse(n, plan["estimate_bytes"], budget, memory_gb)
     evidence = np.zeros((n, setup.n_classes), dtype=np.float32)
     seen = np.zeros(n, dtype=np.int32)
     result = Projection(np.zeros(n, np.uint8), np.zeros(n, np.float32), np.zeros(n, np.uint16))
-    no_probs, (t_read, t_proj, t_depth, t_fuse) = _add_views(setup, views, workers, progress, evidence, seen, result)
+    result.memory = {"estimate_gb": round(plan["estimate_bytes"] / GIB, 3), "budget_gb": round(budget / GIB, 3),
+                     "workers": plan["workers"], "views_in_flight": plan["in_flight"]}  # fmt: skip
+    no_probs, (t_read, t_proj, t_depth, t_fuse) = _add_views(setup, views, plan["workers"], progress, evidence, seen,
+                                                             result, plan["in_flight"])  # fmt: skip
     _check_views_used(setup, views, result, no_probs)
     t3 = time.perf_counter()
     _fuse(setup, evidence, seen, result)
@@ -234,7 +321,8 @@ def _setup(xyz: np.ndarray, views: Sequence[View], labels: Source, table: ClassT
 
 
 def _add_views(setup: _Setup, views: Sequence[View], workers: int | None, progress: bool, evidence: np.ndarray,
-               seen: np.ndarray, result: Projection) -> tuple[list[str], tuple[float, ...]]:  # fmt: skip
+               seen: np.ndarray, result: Projection,
+               in_flight: int | None = None) -> tuple[list[str], tuple[float, ...]]:  # fmt: skip
     """Every view's evidence added to `evidence` and `seen`, in view order; the views used, skipped and their
     patches in `result`. Returns the views without probabilities (log_mode) and the summed times of reading,
     projection, depth and fusion."""
@@ -250,7 +338,7 @@ def _add_views(setup: _Setup, views: Sequence[View], workers: int | None, progre
         # ones up in view order, so the sums (and the labels) do not depend on the number of threads.
         pending: deque = deque()
         queue = iter(views)
-        for view in islice(queue, 2 * workers):
+        for view in islice(queue, in_flight or 2 * workers):  # views read, projected or waiting to be added
             pending.append(pool.submit(_gather, setup, view))
         while pending:
             view, got = pending.popleft().result()

@@ -68,19 +68,29 @@ class _TiledCloud:
             self._bounds[cam] = bounds if exact else None
         return self._bounds[cam]
 
-    def select(self, view: View) -> np.ndarray | None:
-        """Sorted-order indices of the points in columns that may be in view; None for all points."""
+    def _out_of_view(self, view: View) -> np.ndarray | None:
+        """Per column: whether the view's frustum misses it; None when culling is not safe."""
         bounds = self._frustum(view.camera)
         if bounds is None or len(self.starts) == 0:
             return None
         x0, x1, y0, y1 = bounds
         c = self.corners @ view.R.T + (view.R @ self.origin + view.t)
         x, y, z = c[..., 0], c[..., 1], c[..., 2]
-        out = (
+        return (
             (z <= NEAR_M).all(axis=1) | (x > x1 * z).all(axis=1) | (x < x0 * z).all(axis=1)
             | (y > y1 * z).all(axis=1) | (y < y0 * z).all(axis=1)
         )  # fmt: skip
-        if not out.any():
+
+    def selected_count(self, view: View) -> int:
+        """How many points `select` gives the view (all of them where it culls none): what its projection
+        works on, for project's memory plan."""
+        out = self._out_of_view(view)
+        return len(self.order) if out is None or not out.any() else int(self.counts[~out].sum())
+
+    def select(self, view: View) -> np.ndarray | None:
+        """Sorted-order indices of the points in columns that may be in view; None for all points."""
+        out = self._out_of_view(view)
+        if out is None or not out.any():
             return None  # non-finite points, if any, fail every comparison later
         starts, counts = self.starts[~out], self.counts[~out]
         total = int(counts.sum())
