@@ -17,8 +17,8 @@ from .. import __version__
 from ..errors import DebrisTwinError
 
 # Each module defines register(subparsers) adding one subcommand whose `func(args) -> int` runs it.
-COMMAND_MODULES = ("run", "reconstruct", "import_reconstruction", "segment", "project", "measure", "risk", "export",
-                   "report", "evaluate")
+COMMAND_MODULES = ("run", "reconstruct", "import_reconstruction", "import_odm", "segment", "project", "measure",
+                   "risk", "export", "report", "evaluate")
 
 
 def build_parser() -> argparse.ArgumentParser:
