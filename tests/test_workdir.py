@@ -21,6 +21,8 @@ FILE_NAMES = sorted({v.split("{")[0] for v in NAMES.values() if "." in v or "{" 
 # "images" is also a synthetic site's folder of photos, which is not a work folder.
 FOLDER_NAMES = sorted({v for v in NAMES.values() if "." not in v and "{" not in v} - {DenseWorkspace.IMAGES})
 PATH_CALLS = {"Path", "joinpath", "glob", "rglob", "with_name", "join"}
+# Files of other tools' folders that share a work-folder file's name: (module, name).
+FOREIGN = {("core/stages/import_odm.py", "reconstruction.json")}  # an ODM project's opensfm/ model
 
 
 def _docstrings(tree: ast.AST) -> set[int]:
@@ -55,6 +57,8 @@ def spelled_names(path: Path) -> list[str]:
             continue
         text = node.value
         for name in FILE_NAMES:
+            if (path.relative_to(ROOT).as_posix(), name) in FOREIGN and text == name:
+                continue
             if re.search(rf"(?<![\w.]){re.escape(name)}", text):
                 found.append(f"{path.relative_to(ROOT)}:{node.lineno}: {name!r} in {text[:60]!r}")
         if id(node) in joined and text in FOLDER_NAMES:

@@ -79,11 +79,6 @@ if TYPE_CHECKING:
 
 # --- The project's layout ---------------------------------------------------------------------------------
 
-# OpenSfM's file shares its name with the work folder's record (WorkDir.RECONSTRUCTION): spelled whole, the
-# name would read as a work-folder file to tests/test_workdir.py, so it is joined from its stem here.
-_OPENSFM_RECONSTRUCTION = "reconstruction"
-
-
 @dataclass(frozen=True)
 class OdmProject:
     """Where an ODM project (or an OpenSfM dataset under opensfm/) keeps what import-odm reads."""
@@ -91,6 +86,8 @@ class OdmProject:
     root: Path
 
     OPENSFM = "opensfm"
+    # OpenSfM's own model, not the work folder's record of the same name (tests/test_workdir.py allows it here).
+    RECONSTRUCTION = "reconstruction.json"
     TOPOCENTRIC = "reconstruction.topocentric.json"  # ODM's copy of the topocentric reconstruction
     REFERENCE_LLA = "reference_lla.json"
     GEOREFERENCING = "odm_georeferencing"
@@ -100,7 +97,7 @@ class OdmProject:
 
     @property
     def reconstruction(self) -> Path:
-        return self.root / self.OPENSFM / f"{_OPENSFM_RECONSTRUCTION}.json"
+        return self.root / self.OPENSFM / self.RECONSTRUCTION
 
     @property
     def topocentric(self) -> Path:
