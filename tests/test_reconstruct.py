@@ -380,6 +380,53 @@ def test_import_of_a_projected_model_and_cloud_and_of_a_cloud_in_another_frame(s
                   "--trust-cloud-frame", "-o", str(tmp_path / "trusted")]) == 0  # fmt: skip
 
 
+def test_import_of_a_model_and_cloud_in_us_survey_feet_is_metric(survey, tmp_path):
+    """The same model and PLY cloud in NAD83 / Wisconsin North (ftUS), EPSG:2287, given with --epsg: the
+    work folder is in metres, so distances match the UTM import's to the two projections' scale factors
+    (a model read as if its feet were metres would be 3.28 times too large)."""
+    import pycolmap
+
+    from debris_twin.geo import crs as C
+    from debris_twin.geo.georef import umeyama
+    from debris_twin.io.plyio import PointCloud, make_points, write_ply
+
+    images, work, result = survey
+    ours = read_ply(work / "dense" / "fused.ply")
+    sample = np.random.default_rng(2).choice(len(ours), 4000, replace=False)
+    metres = 1200 / 3937
+    # Near the origin east-north-up and the State Plane grid differ by a turn and a scale: fitted, as a
+    # surveyor's software would have placed the model.
+    lat, lon, _ = LocalFrame.from_geo_origin(ours.geo).geodetic_from_enu(ours.xyz[sample])
+    east, north = C.from_lonlat("EPSG:2287", lon, lat)
+    feet = np.column_stack([east, north, ours.xyz[sample, 2] / metres])
+    to_feet = umeyama(ours.xyz[sample], feet, with_scale=True)
+    assert abs(to_feet.scale * metres - 1) < 2e-3  # a foot a foot, to the grid's scale factor
+    rec = pycolmap.Reconstruction(str(work / "sparse"))
+    rec.transform(to_feet.to_pycolmap())
+    (tmp_path / "ft_model").mkdir()
+    rec.write(str(tmp_path / "ft_model"))
+    cloud = PointCloud(make_points(to_feet.apply(ours.xyz), red=ours.points["red"], green=ours.points["green"],
+                                   blue=ours.points["blue"]))  # fmt: skip
+    write_ply(tmp_path / "cloud_ft.ply", cloud)
+    out = tmp_path / "imp"
+    assert _main(["import-reconstruction", str(tmp_path / "ft_model"), "--cloud", str(tmp_path / "cloud_ft.ply"),
+                  "--epsg", "2287", "-o", str(out)]) == 0  # fmt: skip
+    placed = read_ply(out / "dense" / "fused.ply")
+    assert placed.geo.epsg == 2287 and placed.geo.units_m()[0] == metres
+    centres, truth = _centres(out / "sparse"), _centres(work / "sparse")
+    names = sorted(truth)
+    got = np.linalg.norm(centres[names[0]] - centres[names[-1]])
+    want = np.linalg.norm(truth[names[0]] - truth[names[-1]])
+    assert abs(got / want - 1) < 2e-3, (got, want)  # metres, not feet
+    # The cloud too (the grid is turned against east-north-up, so lengths, not extents).
+    far = np.linalg.norm(placed.xyz[sample] - placed.xyz[sample[0]], axis=1)
+    near = np.linalg.norm(ours.xyz[sample] - ours.xyz[sample[0]], axis=1)
+    assert np.abs(far - near).max() < 2e-3 * near.max(), np.abs(far - near).max()
+    # Back in the file's feet, the cloud is where it was given.
+    assert np.abs(placed.geo.to_crs(placed.xyz) - cloud.xyz).max() < 1e-3
+
+
+
 # --- Without GPS ----------------------------------------------------------------------------------
 
 

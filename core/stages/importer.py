@@ -18,6 +18,7 @@ frame stops the import with a message, instead of being labelled through cameras
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 from pathlib import Path
@@ -174,15 +175,21 @@ def _frame_without_gps(rec, dense: PointCloud | None, epsg: int | None,  # noqa:
             offset = np.array(dense.geo.offset)
         else:
             offset = np.round(centres.mean(axis=0))
-        sim = Similarity(1.0, np.eye(3), -offset)
-        origin = GeoOrigin(epsg=int(code), offset=tuple(float(v) for v in offset))
+        named = dense.geo.crs_text if epsg is None and dense is not None and dense.geo is not None else None
+        origin = GeoOrigin.of_crs(named or f"EPSG:{code}", tuple(float(v) for v in offset))
+        # Model (and a PLY cloud) are in the CRS's own units; local coordinates are metres.
+        metres, vertical = origin.units_m()
+        if not math.isclose(metres, vertical, rel_tol=1e-12):
+            raise InputError(f"{staged_sparse.parent}: the model is in {origin.pyproj_crs().name}, whose horizontal "
+                             f"unit ({metres:g} m) and height unit ({vertical:g} m) differ: one similarity cannot "
+                             "bring it to metres; export the model and cloud in a CRS of one unit")  # fmt: skip
+        sim = Similarity(metres, np.eye(3), -metres * offset)
         unscaled = False
         if dense is not None and dense.geo is None:
             dense = PointCloud(dense.points, None, dense.meta)
-            dense.points["x"] -= offset[0]
-            dense.points["y"] -= offset[1]
-            dense.points["z"] -= offset[2]
-        info = {"source": f"EPSG:{code}"}
+            for axis, name in enumerate("xyz"):
+                dense.points[name] = (dense.points[name] - offset[axis]) * metres
+        info = {"source": origin.crs_text}
     elif dense is not None and dense.geo is not None:
         sim, origin, unscaled = Similarity.identity(), dense.geo, bool(dense.meta.get("unscaled", False))
         # The cloud keeps its placement, and with it what its maker knew of its scale.
@@ -237,7 +244,7 @@ def import_reconstruction(
         raise InputError(f"{cloud}: the cloud has no points")
     if dense is not None:
         # A LAS cloud was read around a round offset; in the file it is where the model should be too.
-        in_file = dense.xyz + np.asarray(dense.geo.offset) if dense.geo and dense.geo.offset else dense.xyz
+        in_file = dense.geo.to_crs(dense.xyz) if dense.geo and dense.geo.offset and dense.geo.crs_text else dense.xyz
         grey = (np.mean([dense.points[c].astype(np.float64) for c in ("red", "green", "blue")], axis=0)
                 if all(dense.has(c) for c in ("red", "green", "blue")) else None)  # fmt: skip
         if not trust_cloud_frame:
