@@ -271,3 +271,25 @@ def test_a_large_cloud_into_feet_by_the_fitted_cubic_equals_the_exact_transform(
     monkeypatch.setattr(export, "FAST_MIN_POINTS", n + 1)
     exact = to_output_crs(geo, xyz, ft, "t")
     assert np.abs(fast - exact).max() * US_FT < 1e-4
+
+
+def test_the_crs_named_at_reconstruct_travels_with_the_cloud_to_the_table(tmp_path, capsys):
+    """reconstruct --crs puts the output CRS in the cloud's metadata; measure's table is then in it without
+    being told, and a --crs given to measure still wins."""
+    cloud = _small_cloud(MIAMI)
+    cloud.meta["output_crs"] = "EPSG:2236"
+    root = _measured(tmp_path / "named", cloud)
+    rows = read_table(root / "debris.csv")
+    assert {r["crs"] for r in rows} == {"EPSG:2236"}
+    back_lon, back_lat = C.to_lonlat(2236, np.array([r["easting"] for r in rows]),
+                                     np.array([r["northing"] for r in rows]))  # fmt: skip
+    np.testing.assert_allclose(back_lat, [r["latitude"] for r in rows], atol=1e-7, rtol=0)
+    np.testing.assert_allclose(back_lon, [r["longitude"] for r in rows], atol=1e-7, rtol=0)
+    assert main(["measure", str(root / "labelled.ply"), "-o", str(root), "--crs", "EPSG:6346"]) == 0
+    assert {r["crs"] for r in read_table(root / "debris.csv")} == {"EPSG:6346"}
+    # Checked before the first photo is read: an empty folder is not what it says.
+    (tmp_path / "photos").mkdir()
+    capsys.readouterr()
+    assert main(["reconstruct", str(tmp_path / "photos"), "-o", str(tmp_path / "w"), "--crs", "EPSG:5703"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "vertical CRS only" in err and len(err.splitlines()) == 1

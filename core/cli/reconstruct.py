@@ -60,6 +60,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     scale_from_argument(p)
     p.add_argument("--gps-threshold", type=float, default=d.gps_threshold, metavar="M",
                    help="camera centres farther than this from their GPS position are outliers (default %(default)s)")
+    p.add_argument("--crs", default=None, metavar="CRS",
+                   help="projected CRS of the outputs of the stages after (the debris table's easting and "
+                   "northing, the LAS export, the GeoTIFF heatmaps): EPSG:6346, EPSG:2236, EPSG:6346+5703, WKT "
+                   "or a PROJ string, kept in the cloud's metadata (default: the UTM zone of the site)")  # fmt: skip
     p.add_argument("--strict-georef", action="store_true",
                    help="refuse a GPS georeference that cannot be trusted (under half the cameras agree with it, or "
                    "a scale uncertain by over 3 %%) instead of warning")  # fmt: skip
@@ -90,6 +94,7 @@ def run_reconstruct(args: argparse.Namespace) -> int:
         gps_threshold=args.gps_threshold, camera_model=args.camera_model, refine_focal=args.refine_focal,
         allow_mixed_cameras=args.allow_mixed_cameras, seed=args.seed, workers=args.workers,
         mvs_max_sources=args.mvs_sources, fusion_memory_gb=_fusion_memory(args), strict_georef=args.strict_georef,
+        output_crs=args.crs,
     )  # fmt: skip
     result = reconstruct(args.images, args.workdir, options, progress=not args.no_progress, verbose=args.verbose)
     for warning in result.warnings:

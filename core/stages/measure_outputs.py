@@ -86,9 +86,12 @@ def object_locations(objects: list[DebrisObject], geo: GeoOrigin | None, crs: py
 def write_outputs(outdir: str | os.PathLike[str], cloud: PointCloud, result: MeasureResult,
                   crs: pyproj.CRS | str | None = None) -> WorkDir:  # fmt: skip
     """Write measured.ply, then debris.csv, into the work folder `outdir`, after removing what risk made of
-    the previous table (risk.ply and the heatmaps). `crs`: the table's easting and northing (default: see
-    table_rows). Returns the work folder."""
+    the previous table (risk.ply and the heatmaps). `crs`: the table's easting and northing (default: the
+    cloud's `output_crs`, which reconstruct --crs puts in its metadata, else see table_rows). Returns the
+    work folder."""
     work = WorkDir(outdir)
+    if crs is None:
+        crs = cloud.meta.get("output_crs")  # named at reconstruct (--crs), carried by the cloud
     rows = table_rows(result, cloud.geo, crs)  # a CRS that fails fails before anything is removed
     # What risk made of the previous table goes first: an interruption then leaves measure's old pair,
     # or its new cloud before its new table, which readers refuse as not belonging together.

@@ -89,6 +89,9 @@ class ReconstructOptions:
     gps_threshold: float = 5.0  # m: RANSAC inlier distance between camera centre and GPS position
     gcp_threshold: float = 1.0  # m: same for control points
     strict_georef: bool = False  # refuse a GPS georeference that cannot be trusted (see georef_fit.trust)
+    # The CRS the later stages' outputs use (measure's easting and northing, export, risk's GeoTIFF), carried
+    # in the cloud's metadata; the cloud itself stays in local metres. None: the site's UTM zone.
+    output_crs: str | None = None
     allow_mixed_cameras: bool = False
     fusion_min_pixels: int = 2
     fusion_max_reproj_error: float = 2.0
@@ -100,6 +103,10 @@ class ReconstructOptions:
     mvs: MvsOptions = field(default_factory=MvsOptions)
 
     def validate(self) -> None:
+        if self.output_crs is not None:
+            from .export import parse_output_crs
+
+            parse_output_crs(self.output_crs)  # before the first photo is read
         if self.matcher not in MATCHERS:
             raise InputError(f"matcher must be one of {', '.join(MATCHERS)}, got {self.matcher!r}")
         if self.mapper not in MAPPERS:
@@ -393,6 +400,8 @@ def _dense(run: _Run, stages: Stages, dense_mode: str, k_map: str, georef: dict,
     # The scale's sigma travels with the cloud so that measure can state each volume's error in full.
     meta = {"stage": "reconstruct", "unscaled": unscaled, "georef": georef.get("source"),
             "registered": len(registered), "scale_sigma": georef.get("scale_sigma")}  # fmt: skip
+    if options.output_crs is not None:
+        meta["output_crs"] = options.output_crs
     fusion_opts = [options.fusion_min_pixels, options.fusion_max_reproj_error, options.fusion_max_depth_error,
                    options.fusion_max_normal_error]  # fmt: skip
     fused_from = digest({"up": k_st, "opts": fusion_opts})
