@@ -335,7 +335,28 @@ def parse_spec(data: dict, source: str = "<spec>") -> SiteSpec:
     top = _Reader(data, "", source)
     name = top.string("name", Path(source).stem if source != "<spec>" else "site")
     seed = top.integer("seed", 0, 0, 2**31 - 1)
+    size, origin = _site(top)
+    ground = _ground(top)
+    plywood, girders, pvc, steel, toilets = _debris(top)
+    clutter = _clutter(top)
+    flight = _flight(top)
+    camera = _camera(top)
+    render = _render(top)
+    out = top.sub("output")
+    output = Output(out.boolean("depth", True), out.boolean("instances", True), out.boolean("blend", True))
+    out.done()
+    negatives = hard_negatives(top.sub("hard_negatives"))
+    effects = camera_effects(top.sub("camera_effects"))
+    top.done()
 
+    spec = SiteSpec(name, seed, size, origin, ground, plywood, girders, pvc, steel, toilets, clutter, flight,
+                    camera, render, output, source, negatives, effects)  # fmt: skip
+    _check_view(spec)
+    return spec
+
+
+def _site(top: _Reader) -> tuple[tuple[float, float], Origin]:
+    """[site]: its size and geographic origin."""
     site = top.sub("site")
     size = site.pair("size_m", (30.0, 24.0), 2.0, 2000.0)
     if not site.has("origin"):
@@ -348,7 +369,11 @@ def parse_spec(data: dict, source: str = "<spec>") -> SiteSpec:
                     o.number("alt", 0, -500.0, 9000.0))  # fmt: skip
     o.done()
     site.done()
+    return size, origin
 
+
+def _ground(top: _Reader) -> Ground:
+    """[ground]."""
     g = top.sub("ground")
     ground = Ground(
         slope_deg=g.number("slope_deg", 0.0, 0.0, 15.0),
@@ -361,7 +386,11 @@ def parse_spec(data: dict, source: str = "<spec>") -> SiteSpec:
         texture=g.string("texture", "procedural", ("procedural", "photo")),
     )
     g.done()
+    return ground
 
+
+def _debris(top: _Reader) -> tuple[Plywood, Girders, Pipes, Pipes, Toilets]:
+    """[debris.*]: the debris of each class."""
     debris = top.sub("debris")
     p = debris.sub("plywood")
     plywood = Plywood(
@@ -387,7 +416,11 @@ def parse_spec(data: dict, source: str = "<spec>") -> SiteSpec:
     toilets = Toilets(count=t.integer("count", 0, 0, 100))
     t.done()
     debris.done()
+    return plywood, girders, pvc, steel, toilets
 
+
+def _clutter(top: _Reader) -> Clutter:
+    """[clutter]: background objects."""
     c = top.sub("clutter")
     clutter = Clutter(
         building_frames=c.integer("building_frames", 0, 0, 4),
@@ -397,7 +430,11 @@ def parse_spec(data: dict, source: str = "<spec>") -> SiteSpec:
         soil_piles=c.integer("soil_piles", 0, 0, 30),
     )
     c.done()
+    return clutter
 
+
+def _flight(top: _Reader) -> Flight:
+    """[flight] and [flight.oblique]."""
     f = top.sub("flight")
     ob = f.sub("oblique")
     oblique = Oblique(
@@ -423,7 +460,11 @@ def parse_spec(data: dict, source: str = "<spec>") -> SiteSpec:
         oblique=oblique,
     )
     f.done()
+    return flight
 
+
+def _camera(top: _Reader) -> CameraSpec:
+    """[camera]."""
     cam = top.sub("camera")
     camera = CameraSpec(
         sensor_width_mm=cam.number("sensor_width_mm", 13.2, 1.0, 100.0),
@@ -433,7 +474,11 @@ def parse_spec(data: dict, source: str = "<spec>") -> SiteSpec:
         model=cam.string("model", "synthetic"),
     )
     cam.done()
+    return camera
 
+
+def _render(top: _Reader) -> RenderSpec:
+    """[render]."""
     rd = top.sub("render")
     render = RenderSpec(
         samples=rd.integer("samples", 2, 1, 4096),
@@ -446,18 +491,7 @@ def parse_spec(data: dict, source: str = "<spec>") -> SiteSpec:
         cloud_stride=rd.integer("cloud_stride", 8, 1, 1024),
     )
     rd.done()
-
-    out = top.sub("output")
-    output = Output(out.boolean("depth", True), out.boolean("instances", True), out.boolean("blend", True))
-    out.done()
-    negatives = hard_negatives(top.sub("hard_negatives"))
-    effects = camera_effects(top.sub("camera_effects"))
-    top.done()
-
-    spec = SiteSpec(name, seed, size, origin, ground, plywood, girders, pvc, steel, toilets, clutter, flight,
-                    camera, render, output, source, negatives, effects)  # fmt: skip
-    _check_view(spec)
-    return spec
+    return render
 
 
 def _check_view(spec: SiteSpec) -> None:
