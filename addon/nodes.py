@@ -152,6 +152,8 @@ def _rgba(color: str) -> tuple[float, float, float, float]:
 
 
 def _build_group(group: bpy.types.NodeTree, material: bpy.types.Material) -> None:
+    """The point-display node group, node by node and link by link. Over 100 lines on purpose: one graph,
+    read top to bottom in the order Blender's editor shows it; cut into parts, its links would cross them."""
     group.nodes.clear()
     group.interface.clear()
     group.interface.new_socket("Geometry", in_out="INPUT", socket_type="NodeSocketGeometry")
