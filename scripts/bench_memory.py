@@ -1,4 +1,4 @@
-"""Benchmark: each stage's memory estimate against its measured peak, at larger clouds (issue #26).
+"""Benchmark: each stage's memory estimate against its measured peak, at larger clouds.
 
     python scripts/bench_memory.py [--points 2000000 10000000] [--workers 2]
 

@@ -1,11 +1,11 @@
-"""Rods (pipes and girders) measured by the shape of their section, not only by the grid (issue #29).
+"""Rods (pipes and girders) measured by the shape of their section, not only by the grid.
 
 A pipe two or three 5 cm cells wide is mostly outline: the grid's cells along its flanks take the
 highest points' band for their top and count by the share of their area inside, and a cloud that
 samples the flanks densely (a drone sees the upper three quarters of a lying pipe) came out 9-18 %
-over the envelope that way (issue #29: 18-23 %). A rod is long and its section is the same all along
-it, so every point of it speaks for one section: fitted to all of them at once, the section is known
-to a millimetre. Figures and the command that made them: docs/rods.md.
+over the envelope that way (18-23 % on a cloud made apart from the project). A rod is long and its
+section is the same all along it, so every point of it speaks for one section: fitted to all of them
+at once, the section is known to a millimetre. Figures and the command that made them: docs/rods.md.
 
 For each rod object, in the ground-registered frame (heights over the object's local base, the plane
 `measure` fitted to the ground ring around it):
