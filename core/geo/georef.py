@@ -129,15 +129,6 @@ class LocalFrame:
 # --- UTM (through pyproj: geo/crs.py) -------------------------------------------------------
 
 
-def utm_zone_of_epsg(epsg: int) -> tuple[int, bool] | None:
-    """(zone, south) of a WGS84 UTM EPSG code, None for any other code."""
-    if 32601 <= epsg <= 32660:
-        return epsg - 32600, False
-    if 32701 <= epsg <= 32760:
-        return epsg - 32700, True
-    return None
-
-
 def utm_from_geodetic(lat: np.ndarray, lon: np.ndarray, zone: int, south: bool) -> tuple[np.ndarray, np.ndarray]:
     """Easting and northing (m) in a given WGS84 UTM zone (PROJ's transverse Mercator, via geo/crs.py)."""
     from .crs import from_lonlat, utm_epsg

@@ -173,6 +173,11 @@ class WorkDir:
         """The heatmaps there are now, of every category and the maximum over them."""
         return sorted(p for pattern in self.HEATMAP_PATTERNS for p in self.root.glob(pattern))
 
+    def risk_maps(self) -> list[Path]:
+        """What risk draws from its table that is there now: the heatmap PNGs and the GeoTIFF. Removed
+        together when the table they show goes stale; a rerun's outputs to compare."""
+        return self.heatmaps() + [p for p in (self.heatmap_geotiff,) if p.is_file()]
+
     @property
     def renders(self) -> Path:
         return self.root / self.RENDERS

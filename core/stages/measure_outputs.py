@@ -95,7 +95,7 @@ def write_outputs(outdir: str | os.PathLike[str], cloud: PointCloud, result: Mea
     rows = table_rows(result, cloud.geo, crs)  # a CRS that fails fails before anything is removed
     # What risk made of the previous table goes first: an interruption then leaves measure's old pair,
     # or its new cloud before its new table, which readers refuse as not belonging together.
-    for stale in (*work.root.glob(WorkDir.RISK), *work.heatmaps(), *work.root.glob(WorkDir.HEATMAP_GEOTIFF)):
+    for stale in (*work.root.glob(WorkDir.RISK), *work.risk_maps()):
         stale.unlink()  # (glob: none under a path that is not a folder)
     write_ply(work.measured, measured_cloud(cloud, result, rows))
     write_table(work.debris_table, list(MEASURE_COLUMNS), rows)

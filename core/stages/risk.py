@@ -199,9 +199,8 @@ def rate_workdir(outdir: str | os.PathLike[str], classes: ClassTable, categories
     columns = list(MEASURE_COLUMNS) + [f"{case.key}_J" for case in cases] + ["flies_from_cat", "u_flight_mps"]
     risk_cloud.meta[RISK_DIGEST] = table_digest(columns, out_rows)  # the table follows this cloud
     # Heatmaps of another wind or an earlier table would show in the report (or a GIS) as this run's.
-    for stale in work.heatmaps():
+    for stale in work.risk_maps():
         stale.unlink()
-    work.heatmap_geotiff.unlink(missing_ok=True)
     write_ply(work.risk, risk_cloud)
     write_table(work.debris_table, columns, out_rows)
     # The heatmaps come last: an interruption leaves the new pair without them, never old ones beside it.
