@@ -154,16 +154,16 @@ def test_the_memory_watch_counts_the_stages_worker_processes():
     own = watch.stage_peak
     assert record["peak_memory_gb"] >= 0.19 and own > 200 * 2**20
     assert 0 < record["machine_memory_in_use_gb"] <= watch.machine_total / GB
-    # A peak of this process between two samples counts too, and the next stage starts from its own.
-    import numpy as np
-
-    with MemoryWatch(interval=60) as watch:
-        block = np.ones(300 * 2**20 // 8)
-        del block
-    with MemoryWatch(interval=60) as after:
-        pass
+    # A peak of this process between two samples counts too, and the next stage starts from its own. In a
+    # fresh process: in this one, memory freed by earlier tests can take the block without the RSS growing.
+    probe = ("import numpy as np; from debris_twin.pipeline.runwatch import MemoryWatch\n"
+             "with MemoryWatch(interval=60) as watch:\n    block = np.ones(300 * 2**20 // 8)\n    del block\n"
+             "with MemoryWatch(interval=60) as after:\n    pass\n"
+             "print(watch.stage_peak, after.stage_peak)")  # fmt: skip
+    peaks = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True).stdout.split()
+    peak, after_peak = (float(v) for v in peaks)
     if Path("/proc/self/clear_refs").exists():
-        assert watch.stage_peak > 300 * 2**20 and after.stage_peak < watch.stage_peak - 250 * 2**20
+        assert peak > 300 * 2**20 and after_peak < peak - 250 * 2**20
 
 
 def test_progress_to_a_log_is_a_line_every_few_percent():
