@@ -86,6 +86,16 @@ def test_a_killed_render_still_gives_export_and_report_which_say_why(tmp_path, m
     assert "The site renders are missing:</b> the render stage failed: it was killed by the system" in page
     assert "alt='site overview'" not in page  # the earlier run's render is not passed off as this one's
 
+    # Asked not to render, a rerun that makes the exports again does not pass the old failure on to them.
+    (work / "site.laz").unlink()
+    args.render = False
+    calls.clear()
+    assert args.func(args) == 0
+    assert calls == ["export", "report"]
+    assert "note: no renders in" not in capsys.readouterr().out
+    assert "renders are missing" not in (work / "report.html").read_text()
+    args.render = True
+
     # Fixed (memory freed): the rerun tries the render again, and the report has it and no word of a failure.
     def renders(command):
         out = Path(command[command.index("-o") + 1])

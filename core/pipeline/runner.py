@@ -330,8 +330,8 @@ def _run(args: argparse.Namespace, images: list[Path]) -> int:
     state["labels"] = "truth" if args.truth_labels else f"network {model.name}"
     for number, (name, command, inputs) in enumerate(stages, start=1):
         if command is None:
-            if name == "render":
-                state.pop("renders_missing", None)  # not asked for: nothing to explain
+            if name == "render" and state.pop("renders_missing", None) is not None:
+                save_state()  # not asked for: nothing to explain, also to the export and report that read it
             continue
         outputs = OUTPUTS[name](work.root, masks)
         tag = f"[{number}/{len(stages)}] {name}"
