@@ -63,6 +63,7 @@ from ..errors import InputError
 from ..geo.ground import Plane
 from ..io.plyio import PointCloud, check_coordinate_precision
 from ..io.tables import ClassTable, DebrisClass
+from .boxes import measure_box
 from .measure_footprint import _perimeter_cells, _plan_cover, _plan_extent, _PlanCover
 from .measure_ground import (
     UNSURVEYED_GAP_M,
@@ -169,7 +170,8 @@ class DebrisObject:
     mean_views: float | None = None  # photos that see each of its points, on average
     top_roughness_m: float | None = None  # spread of its top about a plane, inside its outline
     top_height_m: float | None = None  # TOP_HEIGHT_PERCENTILE of its cells' heights
-    volume_method: str = "grid"  # or a rod's section fit: "cylinder", "rectangle", "outline" (stages/rods.py)
+    volume_method: str = "grid"  # or a rod's section fit: "cylinder", "rectangle", "outline" (stages/rods.py),
+    # or a compact unit's "box" (stages/boxes.py)
 
     @property
     def is_unclassified(self) -> bool:
@@ -322,6 +324,12 @@ def _measure_component(
         "top_roughness": _top_roughness(footprint, measured, fr, fc, top[footprint] - base, gs),
         "method": "grid",
         "base_xyz": np.column_stack([fx, fy, base]),  # for a rod's section fit (stages/rods.py)
+        # For a box's fit (stages/boxes.py): each footprint cell's height, weight, and whether it holds points
+        # and is inside the outline.
+        "cell_heights": heights,
+        "cell_weights": weights,
+        "cell_measured": measured[footprint],
+        "cell_interior": ndimage.binary_erosion(footprint)[footprint],
         "base_sigma": s_base,
     }
 
@@ -480,6 +488,8 @@ def _measure_class(site: _Site, debris: DebrisClass, q: np.ndarray, cls: np.ndar
             if debris.shape == "rod":  # by its section's shape where that fits (stages/rods.py)
                 measure_rod(record, q[of_class][point_label == k], debris.envelope_fill < 1.0, noise,
                             site.outline_sigma, site.scale_sigma)  # fmt: skip
+            elif debris.shape == "compact" and debris.envelope_fill >= 1.0:  # a box (stages/boxes.py)
+                measure_box(record, gs)
             record["class"] = debris
             remap[k] = len(records)
             records.append(record)
