@@ -310,35 +310,6 @@ def test_depth_edges_stay_where_the_box_ends(scene):
     assert wrong_surface(MvsOptions()) < 0.85 * wrong_surface(MvsOptions(propagate_radius=0))
 
 
-def test_a_part_seen_by_one_source_gets_depth():
-    """Sources are chosen per view: a part of the view (an object at the site's edge) may be inside one of
-    them only. It gets depth from that one, not the -1 of the others averaged in (none before)."""
-    import cv2
-
-    rng = np.random.default_rng(5)
-    texture = cv2.GaussianBlur(rng.random((1024, 1024)).astype(np.float32), (0, 0), 1.2)
-    texture = (texture - texture.min()) / np.ptp(texture)
-    K = np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1.0]])
-    views, images, depths = [], [], []
-    for cx in (0.0, 5.0, -15.0, -16.0, -17.0):  # the ref sees x in +-13.3 m; the last three up to -1.7 m
-        center = np.array([cx, 0.0, 25.0])
-        R, t = look_at(center, center - np.array([0, 0, 1.0]), up=(0, 1, 0))
-        v = DenseView(f"{cx}.png", K, R, t, W, H, 12.0, 45.0)
-        img, depth = _render(v, texture, 40.0)
-        views.append(v)
-        images.append(img)
-        depths.append(depth)
-    ref, truth = views[0], depths[0]
-    depth, _ = sweep_view(ref, views[1:], images[0], images[1:], MvsOptions())
-    cols = np.arange(W)[None, :] + 0.5
-    x_ground = (cols - W / 2) / F * truth  # the ground point's x under each pixel (the camera is at x = 0)
-    only_one = np.broadcast_to(x_ground > 0.0, depth.shape) & (cols < W - 8)  # inside the source at +5 m only
-    found = only_one & (depth > 0)
-    assert found.sum() > 0.8 * only_one.sum(), (found.sum(), only_one.sum())
-    rel = np.abs(depth[found] - truth[found]) / truth[found]
-    assert np.median(rel) < 0.003, np.median(rel)
-
-
 def test_consistency_and_normals(scene):
     views, images, depths = scene
     photometric = {}

@@ -240,22 +240,13 @@ def _window_inside(weight: np.ndarray, r: int) -> np.ndarray:
 
 
 class _TopK:
-    """Running mean of the k largest of several per-pixel cost maps, over the sources that see the pixel.
-
-    Sources are chosen per view, and an object at the edge of the view is often in only one of them (on
-    the demo, a portable toilet at the site's edge was in one of four sources of the nadir view that saw
-    its roof best). A source whose window falls outside counts -1, and a fixed k of half the sources then
-    averages that -1 in: the roof got no depth in the view, or the wrong one. Each pixel takes the best
-    half of the sources whose window is inside, at least one, at most k.
-    """
+    """Running mean of the k largest of several per-pixel cost maps."""
 
     def __init__(self, k: int) -> None:
         self.k = k
         self.top: list[np.ndarray] = []
-        self.seen: np.ndarray | None = None
 
-    def add(self, c: np.ndarray, inside: np.ndarray) -> None:
-        self.seen = inside.astype(np.int8) if self.seen is None else self.seen + inside
+    def add(self, c: np.ndarray) -> None:
         # An elementwise insertion: top[0] >= top[1] >= ... holds at every pixel.
         for j in range(len(self.top)):
             hi = np.maximum(self.top[j], c)
@@ -265,12 +256,10 @@ class _TopK:
             self.top.append(c)
 
     def mean(self) -> np.ndarray:
-        assert self.seen is not None
-        k_pixel = np.clip((self.seen + 1) // 2, 1, len(self.top)).astype(np.float32)
         out = self.top[0].copy()
-        for j, a in enumerate(self.top[1:], start=1):
-            out += np.where(k_pixel > j, a, np.float32(0.0))
-        out /= k_pixel
+        for a in self.top[1:]:
+            out += a
+        out /= len(self.top)
         return out
 
 
@@ -332,8 +321,8 @@ class _Level:
             H = shift_out @ H @ shift_in
             warped = cv2.warpPerspective(img, H, (self.w, self.h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                          borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)  # fmt: skip
-            inside = _window_inside(np.ascontiguousarray(warped[..., 1]), self.r)
-            top.add(_ncc(self.stats, np.ascontiguousarray(warped[..., 0]), inside, self.r), inside)
+            top.add(_ncc(self.stats, np.ascontiguousarray(warped[..., 0]),
+                         _window_inside(np.ascontiguousarray(warped[..., 1]), self.r), self.r))  # fmt: skip
         return top.mean()
 
     def cost_pixels(self, rho: np.ndarray, k: int) -> np.ndarray:
@@ -357,8 +346,7 @@ class _Level:
             # plane of ones would give, without warping one.
             weight = np.minimum(1.0 + np.minimum(u, (ws - 1) - u), 1.0)
             np.minimum(weight, 1.0 + np.minimum(v, (hs - 1) - v), out=weight)
-            inside = _window_inside(weight, self.r)
-            top.add(_ncc(self.stats, warped, inside, self.r), inside)
+            top.add(_ncc(self.stats, warped, _window_inside(weight, self.r), self.r))
         return top.mean()
 
 
