@@ -2,10 +2,9 @@
 
 A portable toilet is white plastic: its roof is the blankest patch on a site, and the stereo leaves
 much of it out or puts it at the height of the walls seen from the side. The grid (V = GS^2 * sum
-of heights) then counts those cells low: on the demo one toilet came out -57 %, then -16 % after the
-stereo's per-pixel source choice, with the site's true masks. The class table says a compact unit is
-a box (envelope fill 1), so the cells inside its outline that stand well under its top are counted
-at the top's height, where enough of the top is seen to know that height:
+of heights) then counts those cells low. The class table says a compact unit is a box (envelope
+fill 1), so the cells inside its outline that stand well under its top are counted at the top's
+height, where enough of the top is seen to know that height:
 
 - the top: the measured cells within `TOP_BAND_SHARE` of the 90th percentile of their heights (at least
   `TOP_BAND_MIN_M`); its height, their median;
