@@ -124,6 +124,24 @@ def test_fused_cloud_format_and_depth_maps(survey):
         assert np.median(n[:, 2]) < -0.9  # ground faces the (nadir) camera
 
 
+def test_fusion_gives_the_same_cloud_every_time(survey, tmp_path):
+    # On several threads pycolmap's fusion fused the demo's maps to 628,877 points once and 628,934 the next.
+    from debris_twin.pipeline.workdir import DenseWorkspace
+    from debris_twin.stages.dense import read_frame
+    from debris_twin.stages.fusion import fuse
+
+    _, work, result = survey
+    dense = tmp_path / "dense"
+    shutil.copytree(work / "dense", dense, symlinks=True)
+    frame = read_frame(DenseWorkspace(dense).stereo)
+    clouds = []
+    for fused_from in ("first", "second"):  # another origin each time, so that the second fuses anew
+        fuse(dense, FAST, result.geo, {}, frame, fused_from)
+        clouds.append(read_ply(DenseWorkspace(dense).fused).xyz)
+    assert len(clouds[0]) > 30_000
+    assert np.array_equal(clouds[0], clouds[1])
+
+
 def test_dense_cloud_against_opendronemap(survey):
     pytest.importorskip("laspy")
     from debris_twin.io.lasio import las_to_cloud

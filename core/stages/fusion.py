@@ -66,6 +66,10 @@ def fuse(dense: Path, options: ReconstructOptions, geo: GeoOrigin | None, meta: 
                      leave=False):  # fmt: skip
         opts = pycolmap.StereoFusionOptions()
         opts.min_num_pixels = options.fusion_min_pixels
+        # One thread: on several, the same depth maps fuse to other points each time (demo 628,877 and
+        # 628,934 points; the 12 MP survey's volumes up to 3.6 % apart), one gives the same cloud (630,590
+        # twice) at about 1.3 times the time.
+        opts.num_threads = 1
         opts.max_reproj_error = options.fusion_max_reproj_error
         opts.max_depth_error = options.fusion_max_depth_error
         opts.max_normal_error = options.fusion_max_normal_error
