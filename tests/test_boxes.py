@@ -94,3 +94,16 @@ def test_fit_box_needs_the_top_over_a_quarter_of_the_footprint():
     assert raised == pytest.approx(60 * 1.3)
     measured[20:30] = False  # cells without points count in the footprint, not on the top
     assert boxes.fit_box(heights, weights, measured, interior) is None
+
+
+def test_the_plausibility_check_judges_the_fill_the_cloud_shows_not_the_box():
+    # A tall narrow block and a low slab beside it, both labelled toilet (one object): the box would raise
+    # the slab to the block's top, but a thing three quarters low is no toilet, and stays unclassified for it.
+    site = SyntheticSite((-3.0, 3.0, -3.0, 3.0), [GroundPlane(0.0, 40.0)], [
+        SiteObject("box", TOILET, -0.95, 0.0, 0.7, 1.2, 2.3),
+        SiteObject("box", TOILET, 0.35, 0.0, 1.9, 1.2, 0.15),
+    ])  # fmt: skip
+    (obj,) = [o for o in measure_cloud(sample_site(site, spacing=0.02, noise=0.01, seed=7), CLASSES).objects
+              if o.class_name == "portable_toilet"]  # fmt: skip
+    assert obj.volume_method == "box"
+    assert obj.is_unclassified and "top" in obj.unclassified_reason, obj.unclassified_reason

@@ -66,6 +66,7 @@ def measure_box(record: dict, gs: float) -> None:
     _, _, _, raised = fit
     added = gs * gs * raised
     record["volume"] += added
+    record["box_raised"] = added  # the plausibility check judges the fill without it
     record["volume_err"] = math.hypot(record["volume_err"], 0.5 * added)
     record["method"] = METHOD
 

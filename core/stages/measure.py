@@ -172,6 +172,9 @@ class DebrisObject:
     top_height_m: float | None = None  # TOP_HEIGHT_PERCENTILE of its cells' heights
     volume_method: str = "grid"  # or a rod's section fit: "cylinder", "rectangle", "outline" (stages/rods.py),
     # or a compact unit's "box" (stages/boxes.py)
+    # The volume before a box raised its low inner cells: the plausibility check's fill judges what the cloud
+    # shows, not what the box assumes of a thing of its class.
+    unraised_volume_m3: float | None = None
 
     @property
     def is_unclassified(self) -> bool:
@@ -496,6 +499,10 @@ def _measure_class(site: _Site, debris: DebrisClass, q: np.ndarray, cls: np.ndar
     return remap[point_label]
 
 
+def _unraised(obj: DebrisObject) -> float:
+    return obj.volume_m3 if obj.unraised_volume_m3 is None else obj.unraised_volume_m3
+
+
 def check_plausibility(result: MeasureResult, cloud: PointCloud, classes: ClassTable) -> None:
     """Mark each object that is not physically of its class, or that the photos did not agree on, as
     unclassified (stages/plausibility.py), with the reason."""
@@ -510,7 +517,7 @@ def check_plausibility(result: MeasureResult, cloud: PointCloud, classes: ClassT
             Measured(obj.class_name, obj.top_height_m if obj.top_height_m is not None else obj.height_m,
                      obj.length_m, obj.width_m,
                      may_extend_beyond_cloud(obj.unsurveyed_share), obj.mean_confidence, obj.mean_views,
-                     obj.volume_m3 / obj.footprint_m2 if obj.footprint_m2 > 0 else None, obj.volume_m3,
+                     _unraised(obj) / obj.footprint_m2 if obj.footprint_m2 > 0 else None, obj.volume_m3,
                      obj.volume_err_m3, obj.top_roughness_m), classes)  # fmt: skip
     n_unclassified = sum(o.is_unclassified for o in result.objects)
     if n_unclassified:
@@ -568,6 +575,7 @@ def _result(
                 top_roughness_m=rec["top_roughness"],
                 top_height_m=rec["top_height"],
                 volume_method=rec["method"],
+                unraised_volume_m3=rec["volume"] - rec.get("box_raised", 0.0),
             )
         )
     volume_lut = np.zeros(len(records) + 1, dtype=np.float64)
