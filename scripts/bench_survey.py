@@ -6,7 +6,7 @@
 
 Renders the site from its spec when --site holds no complete render (about 70 s a view on 2 cores;
 a rerun resumes it), then `debris-twin run` once with the defaults and once per --memory, renders
-included, each in its own work folder and process, and `debris-twin evaluate` on each. Prints per
+included, each in its own work folder (emptied first) and process, and `debris-twin evaluate` on each. Prints per
 run the time and memory peak of each stage (run.json's own record, worker processes included), the
 dense size chosen, and the objects; then each budgeted run against the defaults: the objects found
 in both, and the largest volume difference of the objects of 0.1 m3 or more. The targets: a peak
@@ -19,6 +19,7 @@ import argparse
 import csv
 import json
 import math
+import shutil
 import subprocess
 import sys
 import time
@@ -52,6 +53,8 @@ def _objects(work: Path) -> list[dict]:
 
 
 def _run(site: Path, work: Path, memory: float | None) -> dict:
+    if work.exists():  # the benchmark's own folder: a fresh run each time, not a resume of the last one
+        shutil.rmtree(work)
     command = _cli() + ["run", str(site / "images"), "-o", str(work)]
     if memory is not None:
         command += ["--memory", f"{memory:g}"]

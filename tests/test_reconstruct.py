@@ -142,6 +142,18 @@ def test_fusion_gives_the_same_cloud_every_time(survey, tmp_path):
     assert np.array_equal(clouds[0], clouds[1])
 
 
+def test_sfm_gives_the_same_model_every_time(survey, tmp_path):
+    # Unseeded, the matcher's RANSAC changed a third of the demo's pairs' inliers from run to run, and
+    # Ceres on several threads moved the mapped cameras by 2e-4 of the site.
+    images, work, first = survey
+    again = reconstruct(images, tmp_path / "work", with_options(FAST, dense="off"))
+    assert again.registered == first.registered
+    before, after = _centres(work / "sparse"), _centres(tmp_path / "work" / "sparse")
+    assert before.keys() == after.keys()
+    for name, centre in before.items():
+        assert np.array_equal(centre, after[name]), name
+
+
 def test_dense_cloud_against_opendronemap(survey):
     pytest.importorskip("laspy")
     from debris_twin.io.lasio import las_to_cloud

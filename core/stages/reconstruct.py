@@ -299,8 +299,8 @@ def _structure(run: _Run, stages: Stages) -> tuple[str, list[str]]:
         lambda: extract_features(db, run.image_dir, images, options, prior_pos, run.mixed, focal),
     )  # fmt: skip
     matcher = resolve_matcher(options, len(images), int(feat.get("pose_priors", 0)))
-    k_match, match = stages.run("matches", {"up": k_feat, "matcher": matcher}, [db],
-                                lambda: match_features(db, matcher, len(images)))  # fmt: skip
+    k_match, match = stages.run("matches", {"up": k_feat, "matcher": matcher, "seed": options.seed}, [db],
+                                lambda: match_features(db, matcher, len(images), options.seed))  # fmt: skip
     if match["verified_pairs"] == 0:
         raise InputError(f"{run.image_dir}: the {len(images)} images do not overlap: no pair has enough verified "
                          "feature matches (is this one survey?)")  # fmt: skip

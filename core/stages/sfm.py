@@ -25,6 +25,7 @@ import numpy as np
 from ..errors import InputError
 from ..io.images import ImageInfo
 from ..stages.folders import fresh_dir, replace_dir
+from .sfm_ids import number_by_name
 
 if TYPE_CHECKING:
     from ..stages.reconstruct import ReconstructOptions
@@ -94,6 +95,7 @@ def extract_features(db: Path, image_dir: Path, images: list[ImageInfo], options
     pycolmap.extract_features(tmp, image_dir, image_names=[im.name for im in images], camera_mode=mode,
                               reader_options=reader, extraction_options=extraction,
                               device=pycolmap.Device.cpu)  # fmt: skip
+    number_by_name(tmp)  # in the threads' finishing order otherwise, and the mapper visits images by id
     database = pycolmap.Database.open(str(tmp))
     try:
         # Priors from EXIF are written by the extractor; a geo.txt replaces them for the spatial matcher.
@@ -131,24 +133,30 @@ def resolve_matcher(options: ReconstructOptions, n_images: int, n_priors: int) -
     return "exhaustive"
 
 
-def match_features(db: Path, matcher: str, n_images: int) -> dict:
+def match_features(db: Path, matcher: str, n_images: int, seed: int = 0) -> dict:
     import pycolmap
 
     tmp = db.with_name(db.name + ".tmp")
     shutil.copyfile(db, tmp)
     matching = pycolmap.FeatureMatchingOptions()
+    # Unseeded, each matcher thread's RANSAC draws from its own generator, and a third of the demo's
+    # pairs came out with other inliers on a second run; seeded, every pair is the same.
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = seed
     device = pycolmap.Device.cpu
     if matcher == "exhaustive":
-        pycolmap.match_exhaustive(tmp, matching_options=matching, device=device)
+        pycolmap.match_exhaustive(tmp, matching_options=matching, verification_options=verification, device=device)
     elif matcher == "spatial":
         pairing = pycolmap.SpatialPairingOptions()
         pairing.max_num_neighbors = int(min(max(n_images - 1, 1), 30))
         pairing.max_distance = 150.0  # m; a survey's neighbours within one footprint or two
-        pycolmap.match_spatial(tmp, matching_options=matching, pairing_options=pairing, device=device)
+        pycolmap.match_spatial(tmp, matching_options=matching, pairing_options=pairing,
+                              verification_options=verification, device=device)
     else:
         pairing = pycolmap.SequentialPairingOptions()
         pairing.overlap = 15
-        pycolmap.match_sequential(tmp, matching_options=matching, pairing_options=pairing, device=device)
+        pycolmap.match_sequential(tmp, matching_options=matching, pairing_options=pairing,
+                                 verification_options=verification, device=device)
     database = pycolmap.Database.open(str(tmp))
     try:
         names = {im.image_id: im.name for im in database.read_all_images()}
@@ -183,6 +191,11 @@ def map_model(db: Path, image_dir: Path, out: Path, mapper: str, seed: int, refi
     if mapper == "incremental":
         opts = pycolmap.IncrementalPipelineOptions()
         opts.random_seed = seed
+        # On several threads, two runs of one database gave other models: the demo's cameras 2e-4 of
+        # the site apart, the 12 MP survey's scale 1.1 % apart (even with the bundle adjustments alone
+        # on one thread). One thread gives the same model every run, in 97-102 s against 93 s on two
+        # threads for that survey's 60 photos.
+        opts.num_threads = 1
         opts.min_model_size = 3
         opts.ba_refine_focal_length = refine_focal
         opts.mapper.abs_pose_refine_focal_length = refine_focal
