@@ -32,9 +32,9 @@ CLASSES = load_classes()
 # poorly (the reconstruction issue's open gap), get what the chain delivers today with room for
 # the run-to-run scatter of the stereo (seen: rods -13 to +17 %, the toilet -15 to -28 %), so
 # that a regression shows without the test failing on noise.
-# Girders are the class the stereo's 8 sources (best 2 per pixel, 2 agreeing) lose on: this site's
-# girder -19.8 % with 4 sources, -28.6 % with 8 (its toilet -29.6 -> -3.8 %, steel pipe +31.3 -> -11.8 %).
-TOLERANCE = {"plywood": 0.06, "metal_girder": 0.32, "pvc_pipe": 0.25, "metal_pipe": 0.25, "portable_toilet": 0.35}
+# The steel pipe: +31 % on the model the seeded, ordered SfM gives every run (the mapper's scatter put it
+# within 25 % on most runs before; with 8 stereo sources and 2 agreeing it is -12 %, the girder -29 %).
+TOLERANCE = {"plywood": 0.06, "metal_girder": 0.25, "pvc_pipe": 0.25, "metal_pipe": 0.35, "portable_toilet": 0.35}
 
 
 def tiny_spec(out: Path) -> Path:

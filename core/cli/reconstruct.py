@@ -75,6 +75,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="accept images from several cameras, each with its own intrinsics")  # fmt: skip
     p.add_argument("--mvs-sources", type=int, default=MvsOptions.max_sources, metavar="N",
                    help="source views per depth map (default %(default)s)")  # fmt: skip
+    p.add_argument("--mvs-agree", type=int, default=MvsOptions.min_consistent, metavar="N",
+                   help="sources whose depth must agree with a pixel's (default %(default)s; "
+                        "2 with --mvs-sources 8 recovers blank roofs near a survey's edge)")  # fmt: skip
     p.add_argument("--workers", type=int, default=d.workers, metavar="N",
                    help="processes for the CPU stereo (default: one per core)")
     p.add_argument("--seed", type=int, default=d.seed, help="random seed (default %(default)s)")
@@ -93,7 +96,8 @@ def run_reconstruct(args: argparse.Namespace) -> int:
         geo=args.geo, gcp=args.gcp, scale_from=tuple(args.scale_from) if args.scale_from else None,
         gps_threshold=args.gps_threshold, camera_model=args.camera_model, refine_focal=args.refine_focal,
         allow_mixed_cameras=args.allow_mixed_cameras, seed=args.seed, workers=args.workers,
-        mvs_max_sources=args.mvs_sources, fusion_memory_gb=_fusion_memory(args), strict_georef=args.strict_georef,
+        mvs_max_sources=args.mvs_sources, mvs_min_consistent=args.mvs_agree,
+        fusion_memory_gb=_fusion_memory(args), strict_georef=args.strict_georef,
         output_crs=args.crs,
     )  # fmt: skip
     result = reconstruct(args.images, args.workdir, options, progress=not args.no_progress, verbose=args.verbose)

@@ -11,11 +11,12 @@ Method, per reference view (all numpy/OpenCV, vectorised over pixels):
 2. Coarsest pyramid level: a sweep of fronto-parallel planes uniform in inverse depth, spaced so
    that neighbouring planes move the image in the sources by about one pixel; each plane warps every
    source with one homography. The matching cost is zero-mean NCC over a square window (box
-   filters); per pixel the mean of the best two sources counts (of up to 8), so a source that is
-   occluded there, or whose image ends before it, does not veto the match. Winner takes all, then a
-   parabola through the neighbouring planes gives sub-plane precision. With 4 sources, a portable
-   toilet at the demo's corner was inside one source only in the nadir views that see its roof, and
-   came out -50 % with true labels; with 8, -5.5 %.
+   filters); per pixel the mean of the best two sources counts (`cost_sources`, at most half of
+   them), so a source that is occluded there does not veto the match. Winner takes all, then a
+   parabola through the neighbouring planes gives sub-plane precision. With 4 sources a portable
+   toilet at the demo's corner is inside one source only in the nadir views that see its roof
+   (-50 % with true labels); 8 sources with 2 agreeing give it its roof (-5.5 %), but thin pipes and
+   girders lose points, and the stereo takes twice as long (docs/method.md, "Stereo sources").
 3. Each finer level (factor 2): the inverse depth is upsampled and refined by testing a few per-pixel
    hypotheses around it (a local sweep with per-pixel remaps), again with sub-step interpolation.
    This costs a full sweep only at the coarsest level, a few warps per source at full size.
@@ -26,11 +27,11 @@ Method, per reference view (all numpy/OpenCV, vectorised over pixels):
    up to 20 cm outside each portable toilet, which made them 9-15 % large with true labels (0-11 %
    with these hypotheses; the median error of the objects of 0.5 m3 or more 5.2 -> 3.5 %).
 4. Pixels with a low NCC or too little texture are dropped (photometric map).
-5. Geometric consistency: a depth survives where at least `min_consistent` (2) sources see the same
+5. Geometric consistency: a depth survives where at least `min_consistent` sources see the same
    surface (their depth reprojects within `max_reproj_px` and `max_rel_depth`), which removes
-   mismatches that a single pair can support (stages/mvs_geometry.py). With 8 sources one agreeing
+   mismatches that a single pair can support (stages/mvs_geometry.py). With 8 sources, one agreeing
    source is too easy to find: on Brighton Beach a tenth of the points were then over 1.5 m off
-   OpenDroneMap's surface, against 0.27 m with two.
+   OpenDroneMap's surface; with two, 0.27 m, as with 4 sources and one.
 6. Normals from the depth map's local plane (camera frame, towards the camera), as fusion needs.
 
 Aerial nadir surveys see mostly near-horizontal surfaces roughly parallel to the image plane, which
@@ -56,7 +57,7 @@ from ..stages.mvs_geometry import consistency_filter, normals_from_depth
 
 @dataclass(frozen=True)
 class MvsOptions:
-    max_sources: int = 8  # source views per reference view
+    max_sources: int = 4  # source views per reference view
     cost_sources: int = 2  # a pixel's cost: the mean NCC of its best this many sources (at most half of them)
     levels: int = 0  # pyramid levels (0: the coarsest, where the full sweep runs, about 200 px wide)
     window_radius: int = 2  # NCC window (2r+1)^2 at every level
@@ -65,7 +66,7 @@ class MvsOptions:
     max_planes: int = 192
     min_ncc: float = 0.25  # photometric: mean NCC of the best sources
     min_texture: float = 0.004  # grey-level std (0..1) in the window; flat patches give no depth
-    min_consistent: int = 2  # geometric: sources that must agree (at most as many as the view has)
+    min_consistent: int = 1  # geometric: sources that must agree (at most as many as the view has)
     max_reproj_px: float = 1.0
     max_rel_depth: float = 0.01
     min_tri_angle_deg: float = 2.0

@@ -66,7 +66,7 @@ def consistency_filter(
             rel = np.abs(Xb[2] - d) / d
             good = full & has_depth & (err <= options.max_reproj_px) & (rel <= options.max_rel_depth)
             count += good
-    return np.where(count >= min(options.min_consistent, len(ref.sources)), d, 0.0).astype(np.float32)
+    return np.where(count >= max(1, min(options.min_consistent, len(ref.sources))), d, 0.0).astype(np.float32)
 
 
 def normals_from_depth(depth: np.ndarray, K: np.ndarray, radius: int = 2) -> np.ndarray:
