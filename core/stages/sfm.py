@@ -139,6 +139,9 @@ def match_features(db: Path, matcher: str, n_images: int, seed: int = 0) -> dict
     tmp = db.with_name(db.name + ".tmp")
     shutil.copyfile(db, tmp)
     matching = pycolmap.FeatureMatchingOptions()
+    # On several threads the matcher gave 6 of the 12 MP survey's 1770 pairs other matches on a second
+    # run (2 of the demo's 435), and the mapper then another model; one thread: 11 s against 8 for the demo.
+    matching.num_threads = 1
     # Unseeded, each matcher thread's RANSAC draws from its own generator, and a third of the demo's
     # pairs came out with other inliers on a second run; seeded, every pair is the same.
     verification = pycolmap.TwoViewGeometryOptions()
