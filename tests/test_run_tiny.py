@@ -32,8 +32,8 @@ CLASSES = load_classes()
 # poorly (the reconstruction issue's open gap), get what the chain delivers today with room for
 # the run-to-run scatter of the stereo (seen: rods -13 to +17 %, the toilet -15 to -28 %), so
 # that a regression shows without the test failing on noise.
-# The steel pipe: +31 % on the model the seeded, ordered SfM gives every run (the mapper's scatter put it
-# within 25 % on most runs before; with 8 stereo sources and 2 agreeing it is -12 %, the girder -29 %).
+# The steel pipe: +31 % on the model the seeded, ordered SfM gives every run (the varying model of before
+# passed 25 % on the runs CI saw; with 8 stereo sources and 2 agreeing it is -12 %, the girder -29 %).
 TOLERANCE = {"plywood": 0.06, "metal_girder": 0.25, "pvc_pipe": 0.25, "metal_pipe": 0.35, "portable_toilet": 0.35}
 
 

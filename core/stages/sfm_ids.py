@@ -7,7 +7,8 @@ other models (3.91 and 3.93 M points, other volumes) from the same photos. Renum
 extraction keeps its threads and makes the ids, and so every later step, the same each run.
 
 This edits COLMAP's database schema (as pycolmap 4.2 writes it) with SQL, before any match exists;
-tests/test_reconstruct.py checks the result through pycolmap.
+tests/test_sfm_ids.py checks the result through pycolmap; tests/test_reconstruct.py that two fresh
+reconstructions give the same model.
 """
 
 from __future__ import annotations
