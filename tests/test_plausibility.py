@@ -79,6 +79,8 @@ def test_evidence_across_views(tmp_path):
     assert "seen by 1.0 photos" in assess(seen_once, CLASSES)
     within_noise = Measured("plywood", 0.3, 2.4, 1.2, volume_m3=0.01, volume_err_m3=0.02)
     assert "not measurably above the ground" in assess(within_noise, CLASSES)
+    assert "measured from 99 points" in assess(Measured("plywood", 0.3, 2.4, 1.2, n_points=99), CLASSES)
+    assert assess(Measured("plywood", 0.3, 2.4, 1.2, n_points=100), CLASSES) == ""
     # Not in the shipped table (a real stack in a noisy cloud was as rough as a boulder): a survey's own
     # table may set it, and then it counts.
     rough = Measured("plywood", 0.33, 0.71, 0.69, top_roughness_m=0.051)
@@ -177,6 +179,24 @@ def test_report_and_export_list_the_unclassified_object_apart(site_with_a_false_
     props = [f["properties"] for f in features if f["properties"]["class"] == "unclassified"]
     assert len(props) == 1 and props[0]["mass_kg"] is None and props[0]["ke_cat3_J"] is None
     assert props[0]["labelled_as"] == "portable_toilet"
+
+
+def test_an_object_of_too_few_points_is_listed_but_not_ranked(tmp_path):
+    # Two offcuts of plywood's size at 3 cm spacing: 0.22 x 0.15 m gives 86 points (what a boulder of
+    # a coarse real survey gives), 0.40 x 0.30 m gives 281.
+    site = SyntheticSite((-4.0, 4.0, -3.0, 3.0), objects=[
+        SiteObject("box", 4, -1.0, 1.0, 2.44, 1.22, 0.30),
+        SiteObject("box", 4, 1.5, -1.5, 0.22, 0.15, 0.05),
+        SiteObject("box", 4, 1.5, 1.5, 0.40, 0.30, 0.05),
+    ], geo=GeoOrigin(lat=29.7604, lon=-95.3698, alt=15.0))  # fmt: skip
+    write_ply(tmp_path / "labelled.ply", sample_site(site, spacing=0.03, noise=0.005, seed=3))
+    assert main(["measure", str(tmp_path / "labelled.ply"), "-o", str(tmp_path)]) == 0
+    rows = sorted(_rows(tmp_path / "debris.csv"), key=lambda r: int(r["n_points"]))
+    assert [r["class"] for r in rows] == ["unclassified", "plywood", "plywood"]
+    few = rows[0]
+    assert float(few["x"]) == pytest.approx(1.5, abs=0.05) and float(few["y"]) == pytest.approx(-1.5, abs=0.05)
+    assert f"measured from {few['n_points']} points (at least 100 needed" in few["unclassified_reason"]
+    assert int(rows[1]["n_points"]) >= 100 and rows[1]["unclassified_reason"] == ""
 
 
 def test_a_misspelt_key_in_the_class_table_is_refused_with_the_closest_one(tmp_path):

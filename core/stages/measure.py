@@ -518,7 +518,7 @@ def check_plausibility(result: MeasureResult, cloud: PointCloud, classes: ClassT
                      obj.length_m, obj.width_m,
                      may_extend_beyond_cloud(obj.unsurveyed_share), obj.mean_confidence, obj.mean_views,
                      _unraised(obj) / obj.footprint_m2 if obj.footprint_m2 > 0 else None, obj.volume_m3,
-                     obj.volume_err_m3, obj.top_roughness_m), classes)  # fmt: skip
+                     obj.volume_err_m3, obj.top_roughness_m, obj.n_points), classes)  # fmt: skip
     n_unclassified = sum(o.is_unclassified for o in result.objects)
     if n_unclassified:
         result.warnings.append(f"{n_unclassified} of {len(result.objects)} objects do not fit their class or were "

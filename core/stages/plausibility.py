@@ -20,7 +20,11 @@ its size, position and the reason, never ranked as a missile of a class it canno
    under MIN_MEAN_CONFIDENCE was outvoted in most photos that saw it (a road edge that one photo
    took for a pipe), and one whose points are seen on average by fewer than MIN_MEAN_VIEWS photos
    has no second opinion. A cloud without `confidence` and `n_views` (labelled elsewhere) skips
-   this check.
+   this part. An object of fewer than MIN_POINTS points is not told apart either: its outline,
+   top and section rest on a handful of cells (at the density `reconstruct` aims for, 4 points a
+   5 cm cell, 100 points are 0.06 m2, a fifth of the smallest object of 0.1 m3 the product must
+   find, a 3 m PVC pipe of 0.11 m). A survey whose photos are coarser than that aim (Brighton
+   Beach: 4 cm ground sample, 0.5 points a cell) leaves small things unmeasurable, and says so.
 """
 
 from __future__ import annotations
@@ -37,6 +41,7 @@ HEIGHT_MARGIN_M = 0.12
 MIN_MEAN_CONFIDENCE = 0.5
 MIN_MEAN_VIEWS = 2.0
 MIN_VOLUME_SIGMAS = 0.7
+MIN_POINTS = 100
 UNCLASSIFIED = "unclassified"
 
 
@@ -55,6 +60,7 @@ class Measured:
     volume_m3: float | None = None
     volume_err_m3: float | None = None  # one sigma
     top_roughness_m: float | None = None  # robust spread of its top about a plane, inside its outline
+    n_points: int | None = None  # the cloud's points that make it
 
 
 def _within(value: float, bounds: tuple[float, float], margin_m: float, lower: bool) -> str | None:
@@ -110,6 +116,8 @@ def envelope_reasons(obj: Measured, debris: DebrisClass) -> list[str]:
 
 def evidence_reasons(obj: Measured) -> list[str]:
     reasons = []
+    if obj.n_points is not None and obj.n_points < MIN_POINTS:
+        reasons.append(f"measured from {obj.n_points} points (at least {MIN_POINTS} needed to tell its shape)")
     if obj.volume_m3 is not None and obj.volume_err_m3 is not None and obj.volume_m3 < (
             MIN_VOLUME_SIGMAS * obj.volume_err_m3):
         reasons.append(f"its volume ({obj.volume_m3:.4f} m3) is within its uncertainty of zero "
