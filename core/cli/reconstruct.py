@@ -76,8 +76,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--mvs-sources", type=int, default=MvsOptions.max_sources, metavar="N",
                    help="source views per depth map (default %(default)s)")  # fmt: skip
     p.add_argument("--mvs-agree", type=int, default=MvsOptions.min_consistent, metavar="N",
-                   help="sources whose depth must agree with a pixel's (default %(default)s; "
-                        "2 with --mvs-sources 8 recovers blank roofs near a survey's edge)")  # fmt: skip
+                   help="sources whose depth must agree with a pixel's (default %(default)s)")  # fmt: skip
+    p.add_argument("--mvs-edge-sources", type=int, default=MvsOptions.edge_sources, metavar="N",
+                   help="more source views per depth map for what its main sources see too little of, "
+                        "such as a white roof at a survey's edge (default %(default)s; 2 is measured in "
+                        "docs/method.md)")  # fmt: skip
     p.add_argument("--workers", type=int, default=d.workers, metavar="N",
                    help="processes for the CPU stereo (default: one per core)")
     p.add_argument("--seed", type=int, default=d.seed, help="random seed (default %(default)s)")
@@ -96,7 +99,7 @@ def run_reconstruct(args: argparse.Namespace) -> int:
         geo=args.geo, gcp=args.gcp, scale_from=tuple(args.scale_from) if args.scale_from else None,
         gps_threshold=args.gps_threshold, camera_model=args.camera_model, refine_focal=args.refine_focal,
         allow_mixed_cameras=args.allow_mixed_cameras, seed=args.seed, workers=args.workers,
-        mvs_max_sources=args.mvs_sources, mvs_min_consistent=args.mvs_agree,
+        mvs_max_sources=args.mvs_sources, mvs_min_consistent=args.mvs_agree, mvs_edge_sources=args.mvs_edge_sources,
         fusion_memory_gb=_fusion_memory(args), strict_georef=args.strict_georef,
         output_crs=args.crs,
     )  # fmt: skip

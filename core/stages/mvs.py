@@ -7,16 +7,18 @@ Input is the undistorted workspace that `pycolmap.undistort_images` writes (pinh
 
 Method, per reference view (all numpy/OpenCV, vectorised over pixels):
 1. Source views: the ones sharing the most sparse points with it at a useful triangulation angle
-   (COLMAP's criterion, simplified); depth range from the sparse points it sees.
+   (COLMAP's criterion, simplified), and optionally up to `edge_sources` more for the parts of the
+   view that fewer than `cost_sources` of those see (stages/mvs_sources.py); depth range from the
+   sparse points it sees.
 2. Coarsest pyramid level: a sweep of fronto-parallel planes uniform in inverse depth, spaced so
    that neighbouring planes move the image in the sources by about one pixel; each plane warps every
    source with one homography. The matching cost is zero-mean NCC over a square window (box
    filters); per pixel the mean of the best two sources counts (`cost_sources`, at most half of
-   them), so a source that is occluded there does not veto the match. Winner takes all, then a
-   parabola through the neighbouring planes gives sub-plane precision. With 4 sources a portable
-   toilet at the demo's corner is inside one source only in the nadir views that see its roof
-   (-50 % with true labels); 8 sources with 2 agreeing give it its roof (-5.5 %), but thin pipes and
-   girders lose points, and the stereo takes twice as long (docs/method.md, "Stereo sources").
+   them), so a source that is occluded there does not veto the match; an edge source counts only
+   where fewer main sources see the pixel. Winner takes all, then a parabola through the
+   neighbouring planes gives sub-plane precision. A portable toilet at the demo's corner is inside
+   one source only in the nadir views that see its roof (-50 % with true labels; -16 % with 2 edge
+   sources); docs/method.md, "Stereo sources", has what was measured.
 3. Each finer level (factor 2): the inverse depth is upsampled and refined by testing a few per-pixel
    hypotheses around it (a local sweep with per-pixel remaps), again with sub-step interpolation.
    This costs a full sweep only at the coarsest level, a few warps per source at full size.
@@ -31,7 +33,8 @@ Method, per reference view (all numpy/OpenCV, vectorised over pixels):
    surface (their depth reprojects within `max_reproj_px` and `max_rel_depth`), which removes
    mismatches that a single pair can support (stages/mvs_geometry.py). With 8 sources, one agreeing
    source is too easy to find: on Brighton Beach a tenth of the points were then over 1.5 m off
-   OpenDroneMap's surface; with two, 0.27 m, as with 4 sources and one.
+   OpenDroneMap's surface; with two, 0.27 m, as with 4 sources and one. Where the main sources fall
+   short, `edge_agree` sources must agree.
 6. Normals from the depth map's local plane (camera frame, towards the camera), as fusion needs.
 
 Aerial nadir surveys see mostly near-horizontal surfaces roughly parallel to the image plane, which
@@ -53,6 +56,7 @@ from ..errors import DebrisTwinError, InputError
 from ..io.atomic import atomic_write
 from ..pipeline.workdir import DenseWorkspace
 from ..stages.mvs_geometry import consistency_filter, normals_from_depth
+from ..stages.mvs_sources import choose_sources, shared_point_scores
 
 
 @dataclass(frozen=True)
@@ -67,6 +71,8 @@ class MvsOptions:
     min_ncc: float = 0.25  # photometric: mean NCC of the best sources
     min_texture: float = 0.004  # grey-level std (0..1) in the window; flat patches give no depth
     min_consistent: int = 1  # geometric: sources that must agree (at most as many as the view has)
+    edge_sources: int = 0  # more sources for what fewer than cost_sources main ones see (stages/mvs_sources.py)
+    edge_agree: int = 3  # geometric, where the main sources fall short: sources that must agree
     max_reproj_px: float = 1.0
     max_rel_depth: float = 0.01
     min_tri_angle_deg: float = 2.0
@@ -88,6 +94,7 @@ class DenseView:
     depth_min: float
     depth_max: float
     sources: list[int] = field(default_factory=list)
+    n_main: int | None = None  # sources[:n_main] count everywhere, the rest where fewer main ones see (None: all)
 
     @property
     def center(self) -> np.ndarray:
@@ -166,28 +173,7 @@ def load_views(dense_dir: str | os.PathLike[str], options: MvsOptions) -> list[D
         lo, hi = np.percentile(z, [0.5, 99.5]) if len(z) >= 10 else (0.0, 0.0)
         v.depth_min = float(lo * options.near_factor)
         v.depth_max = float(hi * options.far_factor)
-    # Source views: shared sparse points, each counted when it is seen at a useful angle.
-    point_views: dict[int, list[int]] = {}
-    for i, pids in enumerate(observed):
-        for p in pids.tolist():
-            point_views.setdefault(p, []).append(i)
-    n = len(views)
-    score = np.zeros((n, n))
-    centers = np.array([v.center for v in views])
-    min_angle = np.radians(options.min_tri_angle_deg)
-    for p, vs in point_views.items():
-        if len(vs) < 2:
-            continue
-        vs_a = np.array(vs)
-        rays = centers[vs_a] - xyz[p]
-        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
-        ang = np.arccos(np.clip(rays @ rays.T, -1, 1))
-        w = np.minimum(ang / min_angle, 1.0) ** 2  # COLMAP-like: down-weight small baselines
-        score[np.ix_(vs_a, vs_a)] += w
-    np.fill_diagonal(score, 0)
-    for i, v in enumerate(views):
-        order = np.argsort(-score[i])
-        v.sources = [int(j) for j in order[: options.max_sources] if score[i, j] > 5]
+    choose_sources(views, shared_point_scores(views, observed, xyz, options.min_tri_angle_deg), options)
     return views
 
 
@@ -283,6 +269,7 @@ class _Level:
         self.stats = _RefStats(ref_img, r)
         self.r = r
         self.src_imgs = src_imgs
+        self.n_main = len(srcs) if ref.n_main is None else ref.n_main
         self._src_pairs: list[np.ndarray] | None = None
         kr_inv = np.linalg.inv(self.Kr)
         self.M, self.b, self.sizes = [], [], []
@@ -321,21 +308,31 @@ class _Level:
         top = _TopK(k)
         shift_in = np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1.0]])
         shift_out = np.array([[1, 0, -0.5], [0, 1, -0.5], [0, 0, 1.0]])
-        for M, b, img in zip(self.M, self.b, self._src_pairs, strict=True):
+        main_inside = np.zeros((self.h, self.w), np.int16)
+        for n, (M, b, img) in enumerate(zip(self.M, self.b, self._src_pairs, strict=True)):
             H = M.copy()
             H[:, 2] += rho * b
             H = shift_out @ H @ shift_in
             warped = cv2.warpPerspective(img, H, (self.w, self.h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                          borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)  # fmt: skip
-            top.add(_ncc(self.stats, np.ascontiguousarray(warped[..., 0]),
-                         _window_inside(np.ascontiguousarray(warped[..., 1]), self.r), self.r))  # fmt: skip
+            inside = self._counted(n, _window_inside(np.ascontiguousarray(warped[..., 1]), self.r), main_inside, k)
+            top.add(_ncc(self.stats, np.ascontiguousarray(warped[..., 0]), inside, self.r))
         return top.mean()
+
+    def _counted(self, n: int, inside: np.ndarray, main_inside: np.ndarray, k: int) -> np.ndarray:
+        """Where source n counts: a main source (listed first) wherever its window is inside it, counted in
+        `main_inside`; an edge source only where fewer than k main ones did."""
+        if n < self.n_main:
+            main_inside += inside
+            return inside
+        return inside & (main_inside < k)
 
     def cost_pixels(self, rho: np.ndarray, k: int) -> np.ndarray:
         import cv2
 
         top = _TopK(k)
-        for M, b, img, (ws, hs) in zip(self.M, self.b, self.src_imgs, self.sizes, strict=True):
+        main_inside = np.zeros((self.h, self.w), np.int16)
+        for n, (M, b, img, (ws, hs)) in enumerate(zip(self.M, self.b, self.src_imgs, self.sizes, strict=True)):
             z = rho * np.float32(b[2])
             z += self._Mp(M, 2)
             u = rho * np.float32(b[0])
@@ -352,7 +349,7 @@ class _Level:
             # plane of ones would give, without warping one.
             weight = np.minimum(1.0 + np.minimum(u, (ws - 1) - u), 1.0)
             np.minimum(weight, 1.0 + np.minimum(v, (hs - 1) - v), out=weight)
-            top.add(_ncc(self.stats, warped, _window_inside(weight, self.r), self.r))
+            top.add(_ncc(self.stats, warped, self._counted(n, _window_inside(weight, self.r), main_inside, k), self.r))
         return top.mean()
 
 
@@ -483,7 +480,7 @@ class _Workspace:
 
     def gray(self, j: int) -> np.ndarray:
         if j not in self.cache:
-            if len(self.cache) > 2 * self.options.max_sources + 4:
+            if len(self.cache) > 2 * (self.options.max_sources + self.options.edge_sources) + 4:
                 self.cache.pop(next(iter(self.cache)))
             self.cache[j] = read_gray(DenseWorkspace(self.dense_dir).images / self.views[j].name)
         return self.cache[j]

@@ -2,7 +2,8 @@
 
 5. Geometric consistency: a depth survives where at least `min_consistent` sources see the same
    surface (their depth reprojects within `max_reproj_px` and `max_rel_depth`), which removes
-   mismatches that a single pair can support.
+   mismatches that a single pair can support. Where fewer than `cost_sources` main sources image the
+   pixel, the edge sources count too and `edge_agree` must agree (stages/mvs_sources.py).
 6. Normals from the depth map's local plane (camera frame, towards the camera), as fusion needs.
 """
 
@@ -40,8 +41,10 @@ def consistency_filter(
     fx_r, fy_r, cx_r, cy_r = ref.K[0, 0], ref.K[1, 1], ref.K[0, 2], ref.K[1, 2]
     has_depth = d > 0
     count = np.zeros((h, w), np.int32)
+    n_main = len(ref.sources) if ref.n_main is None else ref.n_main
+    main_seen = np.zeros((h, w), np.int32)  # main sources that image the pixel's point (listed first)
     with np.errstate(divide="ignore", invalid="ignore"):
-        for j in ref.sources:
+        for n, j in enumerate(ref.sources):
             s = views[j]
             ds = depths.get(j)
             if ds is None:
@@ -53,6 +56,8 @@ def consistency_filter(
             u = (fx * Xs[0] / Xs[2] + cx - 0.5).astype(np.float32)
             v = (fy * Xs[1] / Xs[2] + cy - 0.5).astype(np.float32)
             u[~(Xs[2] > 0)] = -1e6
+            if n < n_main:
+                main_seen += (u >= 0) & (u <= s.width - 1) & (v >= 0) & (v <= s.height - 1)
             # The source depth interpolated at the exact projection, so that the test measures disagreement
             # in depth, not the rounding to the source's pixel grid (large where the source sees the area
             # at another scale, as oblique views do). A sample touching an empty pixel does not count.
@@ -65,8 +70,13 @@ def consistency_filter(
             err = np.hypot(fx_r * Xb[0] / Xb[2] + cx_r - cols, fy_r * Xb[1] / Xb[2] + cy_r - rows)
             rel = np.abs(Xb[2] - d) / d
             good = full & has_depth & (err <= options.max_reproj_px) & (rel <= options.max_rel_depth)
+            if n >= n_main:  # an edge source speaks only where the main ones fall short
+                good &= main_seen < options.cost_sources
             count += good
-    return np.where(count >= max(1, min(options.min_consistent, len(ref.sources))), d, 0.0).astype(np.float32)
+    need = np.full((h, w), max(1, min(options.min_consistent, len(ref.sources))), np.int32)
+    if n_main < len(ref.sources):
+        need[main_seen < options.cost_sources] = max(int(need[0, 0]), options.edge_agree)
+    return np.where(count >= need, d, 0.0).astype(np.float32)
 
 
 def normals_from_depth(depth: np.ndarray, K: np.ndarray, radius: int = 2) -> np.ndarray:

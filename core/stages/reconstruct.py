@@ -127,6 +127,10 @@ class ReconstructOptions:
             raise InputError(f"fusion memory must be a positive number of GB, got {self.fusion_memory_gb}")
         if self.scale_from is not None:
             check_scale_from(self.scale_from)
+        if self.mvs.max_sources < 1 or self.mvs.min_consistent < 1 or self.mvs.edge_sources < 0:
+            raise InputError("--mvs-sources and --mvs-agree must be 1 or more and --mvs-edge-sources 0 or more, "
+                             f"got {self.mvs.max_sources}, {self.mvs.min_consistent} and "
+                             f"{self.mvs.edge_sources}")  # fmt: skip
 
     def to_dict(self) -> dict:
         d = asdict(self)
