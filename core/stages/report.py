@@ -358,8 +358,9 @@ def _unclassified_section(rows: list[dict], classes: ClassTable, geo: GeoOrigin 
     agree on: shown so that nothing is hidden, but with no mass or energy, since no class fits them."""
     largest = sorted(rows, key=lambda r: -r["volume_m3"])[:UNCLASSIFIED_LISTED]
     parts = ["<h2 class='flow'>Not ranked: objects that fit no debris class</h2>",
-             f"<p>{len(rows)} object(s) were labelled as debris, but their size is not that of the class, or most "
-             "photos that see them do not agree on it. They are most likely something else (a curb, a vehicle, "
+             f"<p>{len(rows)} object(s) were labelled as debris, but their size is not that of the class, most "
+             "photos that see them do not agree on it, or the cloud holds too few of their points to tell. They "
+             "are most likely something else (a curb, a vehicle, "
              "a precast box, a patch of dirt). Look at them on site if one could still be loose material."
              + (f" The largest {UNCLASSIFIED_LISTED} are listed; all are in {WorkDir.DEBRIS_TABLE}."
                 if len(rows) > len(largest) else "") + "</p>",
