@@ -674,3 +674,53 @@ def test_stereo_workers_that_cannot_start_are_an_error_not_a_hang(survey, tmp_pa
     done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
     assert done.returncode != 0
     assert "a stereo worker process stopped" in done.stderr and "__main__" in done.stderr
+
+
+_ONE_WORKER = """
+import json, os, sys
+from pathlib import Path
+import cv2
+from debris_twin.stages.mvs import MvsOptions, _Workspace, load_views, stereo_worker_bytes
+src, scratch = Path(sys.argv[1]), Path(sys.argv[2])
+for name in ("images", "sparse"):
+    os.symlink(src / name, scratch / name)
+for name in ("depth_maps", "normal_maps"):
+    (scratch / "stereo" / name).mkdir(parents=True)
+cv2.setNumThreads(1)
+options = MvsOptions()
+views = load_views(scratch, options)
+work = _Workspace(scratch, views, options)
+for i in range(len(views)):
+    work.photometric(i)
+pixels = max(v.width * v.height for v in views)
+# VmHWM, not ru_maxrss: the latter carries the forking parent's peak across exec.
+peak = next(int(line.split()[1]) for line in open("/proc/self/status") if line.startswith("VmHWM")) * 1024
+print(json.dumps({"peak": peak, "estimate": stereo_worker_bytes(pixels, options)}))
+"""
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="reads the peak from /proc")
+def test_one_stereo_worker_stays_within_its_planned_memory(survey, tmp_path):
+    import subprocess
+    import sys
+
+    _, work, _ = survey
+    out = subprocess.run([sys.executable, "-c", _ONE_WORKER, str(work / "dense"), str(tmp_path)],
+                         capture_output=True, text=True, check=True)  # fmt: skip
+    figures = json.loads(out.stdout.strip().splitlines()[-1])
+    # The planner's estimate (stereo_worker_bytes) against what one worker took over every view.
+    assert 0.7 < figures["peak"] / figures["estimate"] < 1.15, figures
+
+
+def test_stereo_workers_are_planned_from_the_memory_budget():
+    from debris_twin.stages.mvs import MvsOptions, plan_workers, stereo_worker_bytes
+
+    options = MvsOptions()
+    each = stereo_worker_bytes(2_488_852, options)  # the 12 MP survey's dense size
+    assert 0.6e9 < each < 0.75e9
+    assert plan_workers(8, 2_488_852, options, None) == (8, "")
+    assert plan_workers(8, 2_488_852, options, 8.5 * each) == (8, "")
+    workers, why = plan_workers(8, 2_488_852, options, 3.5 * each)
+    assert workers == 3 and why.startswith("stereo on 3 worker(s), not 8: each needs about 0.")
+    assert plan_workers(4, 2_488_852, options, 0.1 * each)[0] == 1  # never none: one view at a time
+    assert stereo_worker_bytes(2_488_852, MvsOptions(edge_sources=2)) > each

@@ -45,6 +45,7 @@ since the NCC threshold rejects the windows that do not fit.
 from __future__ import annotations
 
 import os
+import sys
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field
@@ -534,13 +535,40 @@ def default_workers() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
+# One worker's peak: the interpreter with numpy, OpenCV and the views, then per pixel of the dense size its
+# cache of grey images (4 bytes each, up to 2 x sources + 5 of them) and a view's sweep (pyramids, warps, NCC
+# and cost maps). Measured peaks of one worker over 12 views: 214 MB at 0.48 M pixels (the demo), 625 MB at
+# 2.49 M (the 12 MP survey), 668 MB there with 2 edge sources; this estimate gives 231, 658 and 697 MB.
+STEREO_WORKER_BASE_BYTES = 130 * 2**20
+STEREO_SWEEP_BYTES_PER_PIXEL = 160
+
+
+def stereo_worker_bytes(pixels: int, options: MvsOptions) -> float:
+    """Peak bytes of one stereo worker for views of `pixels` pixels (see STEREO_SWEEP_BYTES_PER_PIXEL)."""
+    cached = 2 * (options.max_sources + options.edge_sources) + 5
+    return float(STEREO_WORKER_BASE_BYTES + pixels * (4 * cached + STEREO_SWEEP_BYTES_PER_PIXEL))
+
+
+def plan_workers(requested: int, pixels: int, options: MvsOptions, budget_bytes: float | None) -> tuple[int, str]:
+    """How many stereo workers fit the memory budget (at least one), and a line saying why when that is fewer
+    than `requested` (else '')."""
+    if budget_bytes is None:
+        return requested, ""
+    each = stereo_worker_bytes(pixels, options)
+    fits = max(1, int(budget_bytes // each))
+    if fits >= requested:
+        return requested, ""
+    return fits, (f"stereo on {fits} worker(s), not {requested}: each needs about {each / 2**30:.2f} GB at "
+                  f"{pixels / 1e6:.1f} M pixels a view, and the budget is {budget_bytes / 2**30:.1f} GB")  # fmt: skip
+
+
 def run_mvs(dense_dir: str | os.PathLike[str], options: MvsOptions, progress: bool = False,
-            workers: int | None = None) -> dict:  # fmt: skip
+            workers: int | None = None, memory_bytes: float | None = None) -> dict:  # fmt: skip
     """Depth and normal maps for every view of the workspace; resumes on existing photometric maps.
 
-    Views are independent, so `workers` processes (default: one per core) take them in turn; the
-    maps are the same for any number of workers. Returns per-view statistics (valid pixel fractions,
-    sources).
+    Views are independent, so `workers` processes (default: one per core, as many as `memory_bytes`
+    holds: plan_workers) take them in turn; the maps are the same for any number of workers. Returns
+    per-view statistics (valid pixel fractions, sources).
     """
     import multiprocessing
 
@@ -551,6 +579,9 @@ def run_mvs(dense_dir: str | os.PathLike[str], options: MvsOptions, progress: bo
     todo = [i for i, v in enumerate(views)
             if _map_shape(depth_map_path(dense_dir, v.name, "photometric")) != (v.height, v.width)]  # fmt: skip
     workers = max(1, min(workers or default_workers(), len(views)))
+    workers, why = plan_workers(workers, max(v.width * v.height for v in views), options, memory_bytes)
+    if why:
+        print(f"debris-twin reconstruct: {why}", file=sys.stderr)
     hide = None if progress else True
     if workers == 1:
         work = _Workspace(dense_dir, views, options)
