@@ -193,12 +193,13 @@ def test_run_passes_the_reconstruction_options_on(tmp_path, monkeypatch):
     monkeypatch.setattr(cli, "main", lambda argv: calls.append(list(argv)) or 0)
     args = cli.build_parser().parse_args(["run", str(DEMO / "images"), "-o", str(tmp_path / "w"), "--truth-labels",
                                       str(DEMO / "truth" / "labels"), "--no-render", "--dense-size", "1120",
-                                      "--mapper", "global", "--max-image-size", "1200", "--workers", "3"])  # fmt: skip
+                                      "--mapper", "global", "--max-image-size", "1200", "--workers", "3",
+                                      "--mvs-sources", "6", "--mvs-agree", "2", "--mvs-edge-sources", "2"])  # fmt: skip
     assert args.func(args) == 0
     reconstruct = calls[0]
     assert reconstruct[0] == "reconstruct"
     for flag, value in (("--dense-size", "1120"), ("--mapper", "global"), ("--max-image-size", "1200"),
-                        ("--workers", "3")):
+                        ("--workers", "3"), ("--mvs-sources", "6"), ("--mvs-agree", "2"), ("--mvs-edge-sources", "2")):
         assert reconstruct[reconstruct.index(flag) + 1] == value
     assert [c[0] for c in calls] == ["reconstruct", "project", "measure", "risk", "export", "report"]
 

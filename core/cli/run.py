@@ -63,6 +63,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--mapper", choices=("incremental", "global"), default=None, help="passed to reconstruct")
     p.add_argument("--workers", type=int, default=None, metavar="N",
                    help="passed to reconstruct: processes for the CPU stereo (default: one per core)")  # fmt: skip
+    p.add_argument("--mvs-sources", type=int, default=None, metavar="N",
+                   help="passed to reconstruct: source views per depth map")  # fmt: skip
+    p.add_argument("--mvs-agree", type=int, default=None, metavar="N",
+                   help="passed to reconstruct: sources whose depth must agree with a pixel's")  # fmt: skip
+    p.add_argument("--mvs-edge-sources", type=int, default=None, metavar="N",
+                   help="passed to reconstruct: more source views for the edges of each depth map, such as a "
+                   "white roof at the survey's edge")  # fmt: skip
     p.add_argument("--segment-size", type=segment_size, default="auto", metavar="PX|auto|model",
                    help="the network's long side, passed to segment as --size; auto (default): the one at which "
                    "a network pixel covers the ground the model's volume calibration was fitted at, from the "

@@ -218,7 +218,8 @@ def _reconstruct_command(args: argparse.Namespace, work: WorkDir, imported: dict
     reconstruct = ["reconstruct", str(args.images), "-o", str(work.root)]
     reconstruct_options = (("--geo", args.geo), ("--gcp", args.gcp), ("--max-image-size", args.max_image_size),
                            ("--dense-size", args.dense_size), ("--mapper", args.mapper), ("--workers", args.workers),
-                           ("--fusion-memory", args.fusion_memory))  # fmt: skip
+                           ("--fusion-memory", args.fusion_memory), ("--mvs-sources", args.mvs_sources),
+                           ("--mvs-agree", args.mvs_agree), ("--mvs-edge-sources", args.mvs_edge_sources))  # fmt: skip
     for flag, value in reconstruct_options:
         if value is not None:
             reconstruct += [flag, str(value)]
