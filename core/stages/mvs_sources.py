@@ -6,8 +6,8 @@ things want: a pipe seen from two nearby photos looks the same in both.
 
 Edge sources: a pixel's cost is the mean NCC of its best `cost_sources` sources, so a pixel that fewer
 main sources see has no depth. That is the view's edge, and whatever stands there: the demo's toilet at
-the survey's corner is inside one of the four main sources of each nadir view that sees its roof, and
-came out -50 % with true labels. Up to `edge_sources` more views (none unless asked: on the 12 MP
+the survey's corner is inside only one of the four main sources of three of the five views that see its
+roof, and came out -50 % with true labels. Up to `edge_sources` more views (none unless asked: on the 12 MP
 survey they cost the girders what they gave the demo's toilet) are chosen to see what the main ones
 leave short: a grid of the view's pixels is placed at the middle of its sparse depths, and each pick is
 the view that sees the most samples still seen by fewer than `cost_sources`. An edge source counts only
