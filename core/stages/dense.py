@@ -179,14 +179,12 @@ def stereo(dense: Path, mode: str, options: ReconstructOptions, key: str, frame:
         pycolmap.patch_match_stereo(str(dense), options=pm)
         stats = {"method": "colmap patch_match_stereo (CUDA)"}
     else:
-        from ..stages.fusion import FUSION_MEMORY_SHARE, physical_memory_bytes
+        from ..stages.fusion import fusion_budget_bytes
         from ..stages.mvs import run_mvs
 
-        # The stereo's workers share the budget fusion has after them (--fusion-memory, else its share).
-        budget = (options.fusion_memory_gb * 2**30 if options.fusion_memory_gb is not None
-                  else FUSION_MEMORY_SHARE * physical_memory_bytes())  # fmt: skip
+        # The stereo's workers share the budget fusion has after them.
         per_view = run_mvs(dense, options.mvs, progress=progress, workers=options.workers or None,
-                           memory_bytes=budget)  # fmt: skip
+                           memory_bytes=fusion_budget_bytes(options.fusion_memory_gb))  # fmt: skip
         stats = {
             "method": "plane sweep (CPU)",
             "views": per_view,

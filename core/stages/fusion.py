@@ -54,8 +54,7 @@ def fuse(dense: Path, options: ReconstructOptions, geo: GeoOrigin | None, meta: 
         points = make_points(xyz, red=cloud.points["red"], green=cloud.points["green"], blue=cloud.points["blue"])
         write_ply(ws.fused, PointCloud(points, geo, meta))
         return {"points": int(len(xyz)), "moved_from_earlier_georef": True}
-    budget = (options.fusion_memory_gb * 2**30 if options.fusion_memory_gb is not None
-              else FUSION_MEMORY_SHARE * physical_memory_bytes())  # fmt: skip
+    budget = fusion_budget_bytes(options.fusion_memory_gb)
     estimate = sum(f.pixels for f in view_footprints(dense, extents=False)) * FUSION_BYTES_PER_PIXEL
     plan = None
     if estimate > budget:
@@ -103,6 +102,11 @@ def fuse(dense: Path, options: ReconstructOptions, geo: GeoOrigin | None, meta: 
             "largest_tile_gb": round((plan.largest_bytes if plan else estimate) / 2**30, 2),
             "memory_estimate_gb": round(estimate / 2**30, 2),
             "memory_budget_gb": round(budget / 2**30, 2)}  # fmt: skip
+
+
+def fusion_budget_bytes(fusion_memory_gb: float | None) -> float:
+    """The bytes fusion may plan for: --fusion-memory, else FUSION_MEMORY_SHARE of the machine's."""
+    return fusion_memory_gb * 2**30 if fusion_memory_gb is not None else FUSION_MEMORY_SHARE * physical_memory_bytes()
 
 
 def physical_memory_bytes() -> int:
@@ -243,4 +247,5 @@ def _fused_from(path: Path, fused_from: str) -> tuple[PointCloud, Similarity] | 
 
 
 __all__ = ["FUSION_BYTES_PER_PIXEL", "FUSION_MEMORY_SHARE", "FusionPlan", "FusionTile", "ViewFootprint", "fuse",
+           "fusion_budget_bytes",
            "physical_memory_bytes", "plan_fusion_tiles", "view_footprints"]

@@ -17,8 +17,8 @@ Method, per reference view (all numpy/OpenCV, vectorised over pixels):
    them), so a source that is occluded there does not veto the match; an edge source counts only
    where fewer main sources see the pixel. Winner takes all, then a parabola through the
    neighbouring planes gives sub-plane precision. A portable toilet at the demo's corner is inside
-   one source only in the nadir views that see its roof (-50 % with true labels; -16 % with 2 edge
-   sources); docs/method.md, "Stereo sources", has what was measured.
+   one source only in three of the five views that see its roof (-50 % with true labels; -16 % with 2
+   edge sources); docs/method.md, "Stereo sources", has what was measured.
 3. Each finer level (factor 2): the inverse depth is upsampled and refined by testing a few per-pixel
    hypotheses around it (a local sweep with per-pixel remaps), again with sub-step interpolation.
    This costs a full sweep only at the coarsest level, a few warps per source at full size.
@@ -309,7 +309,7 @@ class _Level:
         top = _TopK(k)
         shift_in = np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1.0]])
         shift_out = np.array([[1, 0, -0.5], [0, 1, -0.5], [0, 0, 1.0]])
-        main_inside = np.zeros((self.h, self.w), np.int16)
+        main_inside = self._main_inside()
         for n, (M, b, img) in enumerate(zip(self.M, self.b, self._src_pairs, strict=True)):
             H = M.copy()
             H[:, 2] += rho * b
@@ -320,9 +320,15 @@ class _Level:
             top.add(_ncc(self.stats, np.ascontiguousarray(warped[..., 0]), inside, self.r))
         return top.mean()
 
-    def _counted(self, n: int, inside: np.ndarray, main_inside: np.ndarray, k: int) -> np.ndarray:
+    def _main_inside(self) -> np.ndarray | None:
+        """A per-pixel count of the main sources whose window is inside them, where edge sources need it."""
+        return np.zeros((self.h, self.w), np.int16) if self.n_main < len(self.M) else None
+
+    def _counted(self, n: int, inside: np.ndarray, main_inside: np.ndarray | None, k: int) -> np.ndarray:
         """Where source n counts: a main source (listed first) wherever its window is inside it, counted in
         `main_inside`; an edge source only where fewer than k main ones did."""
+        if main_inside is None:  # no edge sources: nothing to count
+            return inside
         if n < self.n_main:
             main_inside += inside
             return inside
@@ -332,7 +338,7 @@ class _Level:
         import cv2
 
         top = _TopK(k)
-        main_inside = np.zeros((self.h, self.w), np.int16)
+        main_inside = self._main_inside()
         for n, (M, b, img, (ws, hs)) in enumerate(zip(self.M, self.b, self.src_imgs, self.sizes, strict=True)):
             z = rho * np.float32(b[2])
             z += self._Mp(M, 2)

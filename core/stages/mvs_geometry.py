@@ -42,6 +42,7 @@ def consistency_filter(
     has_depth = d > 0
     count = np.zeros((h, w), np.int32)
     n_main = len(ref.sources) if ref.n_main is None else ref.n_main
+    has_edge = n_main < len(ref.sources)
     main_seen = np.zeros((h, w), np.int32)  # main sources that image the pixel's point (listed first)
     with np.errstate(divide="ignore", invalid="ignore"):
         for n, j in enumerate(ref.sources):
@@ -56,7 +57,7 @@ def consistency_filter(
             u = (fx * Xs[0] / Xs[2] + cx - 0.5).astype(np.float32)
             v = (fy * Xs[1] / Xs[2] + cy - 0.5).astype(np.float32)
             u[~(Xs[2] > 0)] = -1e6
-            if n < n_main:
+            if has_edge and n < n_main:
                 main_seen += (u >= 0) & (u <= s.width - 1) & (v >= 0) & (v <= s.height - 1)
             # The source depth interpolated at the exact projection, so that the test measures disagreement
             # in depth, not the rounding to the source's pixel grid (large where the source sees the area
@@ -74,7 +75,7 @@ def consistency_filter(
                 good &= main_seen < options.cost_sources
             count += good
     need = np.full((h, w), max(1, min(options.min_consistent, len(ref.sources))), np.int32)
-    if n_main < len(ref.sources):
+    if has_edge:
         need[main_seen < options.cost_sources] = max(int(need[0, 0]), options.edge_agree)
     return np.where(count >= need, d, 0.0).astype(np.float32)
 
