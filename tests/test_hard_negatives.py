@@ -321,3 +321,34 @@ def test_the_extension_zip_carries_the_texture_tiles(tmp_path):
     tiles = ("asphalt.jpg", "grass.jpg", "gravel.jpg", "NOTICE.md", "LICENSE")
     assert {f"addon/site/textures/{n}" for n in tiles} <= names
     assert {"addon/io/site/negatives.py", "addon/site/effects.py", "core/synth/site_extras.py"} <= names
+
+
+def test_training_sites_with_hard_negatives_parse_lay_out_and_keep_their_own_seeds():
+    """scripts/make_training_sites.py --hard-negatives: the drawn specs are valid, lay out with their debris,
+    carry every kind across a few seeds, and never reuse a seed of the first training set or of a test site."""
+    sys.path.insert(0, str(ROOT / "scripts"))
+    try:
+        training = importlib.import_module("make_training_sites")
+    finally:
+        sys.path.pop(0)
+    layout = _layout()
+    seen, debris_kinds = set(), set()
+    for seed in range(training.HARD_NEGATIVE_SEEDS["train"], training.HARD_NEGATIVE_SEEDS["train"] + 4):
+        data = training.add_hard_negatives(training.site_spec(seed, 16, (640, 480)), np.random.default_rng([seed, 17]))
+        spec = parse_spec(tomllib.loads(training.dump_toml(data)), f"train_{seed}.toml")
+        assert spec.seed == seed
+        try:
+            site = layout.build_site(spec)
+        except InputError as error:  # a draw that does not fit is skipped by the script, as before
+            assert "leaves no room" in str(error)
+            continue
+        names = {o.name.rsplit("_", 1)[0] for o in site.objects if o.class_id == 0}
+        seen |= names & set(KINDS)
+        debris_kinds |= {o.class_id for o in site.objects if o.class_id != 0}
+    assert debris_kinds == {1, 2, 3, 4, 5}  # the debris of the demo's distribution is still there
+    assert len(seen) >= 8, seen  # most kinds, in four draws
+    first, hard = training.SEEDS, training.HARD_NEGATIVE_SEEDS
+    assert hard["train"] > first["train"] + 100 and hard["val"] > first["val"] + 100
+    seeds = training.site_seeds(hard["train"], 40) + training.site_seeds(hard["val"], 5)
+    scene_seeds = {_data(scene).get("seed") for scene in SCENES.glob("*.toml")}
+    assert 2024 in scene_seeds and len(set(seeds)) == 45 and not set(seeds) & scene_seeds
