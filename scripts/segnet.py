@@ -93,3 +93,61 @@ class SegNet(nn.Module):
         top = self.refine_half(torch.cat([top, self.stem_lateral(stem)], 1))
         top = F.interpolate(top, size=x.shape[-2:], mode="bilinear", align_corners=False)
         return self.head(self.refine_full(torch.cat([top, x], 1)))
+
+
+def load_folded_onnx(model: SegNet, path: str) -> None:
+    """Start `model` from the weights of an exported float ONNX file of this network.
+
+    The export folds each batch norm into the convolution before it, so the file holds one weight and one
+    bias per convolution. They go into the convolutions in the order the network runs them (which is the
+    order of the ONNX graph's Conv nodes, checked by shape), and each folded batch norm becomes the identity
+    plus that bias. Fine-tuning from here must keep the batch norms in eval mode (`freeze_batch_norm`):
+    their running statistics are those of the folded weights. The per-class logit offsets the calibration
+    added after the head are not taken: training learns raw logits, and the offsets are fitted again after.
+    """
+    import onnx
+    from onnx import numpy_helper
+
+    graph = onnx.load(path).graph
+    weights = {i.name: numpy_helper.to_array(i) for i in graph.initializer}
+    convs = [n for n in graph.node if n.op_type == "Conv"]
+    order: list[str] = []
+    modules = dict(model.named_modules())
+    hooks = [m.register_forward_pre_hook(lambda _m, _x, name=name: order.append(name))
+             for name, m in modules.items() if isinstance(m, nn.Conv2d)]  # fmt: skip
+    was_training = model.training
+    model.eval()
+    with torch.no_grad():
+        model(torch.zeros(1, 3, 64, 64))
+    for hook in hooks:
+        hook.remove()
+    if len(order) != len(convs):
+        raise ValueError(f"{path}: {len(convs)} convolutions, this network has {len(order)}")
+    with torch.no_grad():
+        for name, node in zip(order, convs, strict=True):
+            conv = modules[name]
+            weight = torch.from_numpy(weights[node.input[1]].copy())
+            bias = torch.from_numpy(weights[node.input[2]].copy())
+            if tuple(conv.weight.shape) != tuple(weight.shape):
+                raise ValueError(f"{path}: {name} is {tuple(conv.weight.shape)}, the file's is {tuple(weight.shape)}")
+            conv.weight.copy_(weight)
+            if conv.bias is not None:
+                conv.bias.copy_(bias)
+                continue
+            parent, _, index = name.rpartition(".")
+            if name.endswith(("conv1", "conv2")):
+                norm = modules[name[:-5] + "bn" + name[-1]]
+            else:  # stem.0 -> stem.1, down.0 -> down.1, smooth.0 -> smooth.1, refine_half.0 -> .1
+                norm = modules[f"{parent}.{int(index) + 1}"]
+            norm.weight.fill_(1.0)
+            norm.bias.copy_(bias)
+            norm.running_mean.zero_()
+            norm.running_var.fill_(1.0 - norm.eps)
+    model.train(was_training)
+
+
+def freeze_batch_norm(model: nn.Module) -> None:
+    """Batch norms in eval mode (running statistics fixed; their scale and shift still learn)."""
+    for module in model.modules():
+        if isinstance(module, nn.BatchNorm2d):
+            module.eval()

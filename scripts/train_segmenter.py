@@ -3,6 +3,7 @@
     pip install -e '.[train]'
     python scripts/train_segmenter.py --train SITEDIR... --val SITEDIR... -o WORKDIR [--minutes 40] [--resume]
     python scripts/train_segmenter.py --export WORKDIR/best.pt -o core/models/segmenter.onnx
+    python scripts/train_segmenter.py --init FLOAT.onnx --train ... --val ... -o WORKDIR   (fine-tune)
 
 A SITEDIR is what scripts/make_site.py writes: images/NNNN.jpg and truth/labels/NNNN.png. The
 validation sites must be other sites (other seeds) than the training ones; the log reports IoU per
@@ -13,6 +14,9 @@ is class-weighted cross-entropy plus a soft Dice term over the debris classes; t
 warms up, then follows a cosine over whichever runs out first, the epochs or `--minutes`. Steps run
 in bfloat16 autocast (about 3x faster on CPUs with AMX), evaluation and export in float32.
 Checkpoints are written every epoch (atomically), so `--resume` continues an interrupted run.
+`--init FLOAT.onnx` starts from an exported float model of this network instead of random weights
+(segnet.load_folded_onnx), with its batch norms frozen: that is how a shipped model is fine-tuned on
+new sites without its checkpoint.
 """
 
 from __future__ import annotations
@@ -29,11 +33,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
+from segnet import SegNet, freeze_batch_norm, load_folded_onnx  # scripts/segnet.py, beside this file
 from torch.nn import functional as F  # noqa: N812
 
 try:
     from debris_twin.io.tables import load_classes
-    from debris_twin.segnet import SegNet
     from debris_twin.stages.segment import METADATA_KEY, iou_per_class
 except ImportError:  # run from a checkout without the package installed
     raise SystemExit("install the project first: pip install -e '.[train]'") from None
@@ -180,6 +184,8 @@ def evaluate(
             predicted.append(np.asarray(class_ids, np.uint8)[logits.argmax(0).cpu().numpy()])
             truth.append(label)
     model.train()
+    if getattr(model, "frozen_batch_norm", False):
+        freeze_batch_norm(model)
     return iou_per_class(np.concatenate([p.ravel() for p in predicted]), np.concatenate([t.ravel() for t in truth]),
                          class_ids)  # fmt: skip
 
@@ -214,7 +220,13 @@ def train(args: argparse.Namespace) -> None:
     weights = 1.0 / np.sqrt(np.maximum(pixel_counts / pixel_counts.sum(), 1e-4))
     weights = torch.tensor(weights / weights.mean(), dtype=torch.float32).to(args.device)
 
-    model = SegNet(len(class_ids)).to(args.device, memory_format=torch.channels_last)
+    model = SegNet(len(class_ids))
+    if args.init:
+        load_folded_onnx(model, str(args.init))
+        model.frozen_batch_norm = True
+        freeze_batch_norm(model)
+        print(f"starting from {args.init} (batch norms frozen)")
+    model = model.to(args.device, memory_format=torch.channels_last)
     debris_indices = [k for k, i in enumerate(class_ids) if i != 0]
     monitor_pairs = val_pairs[:: max(1, args.val_stride)]
     optimiser = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=1e-4)
@@ -274,7 +286,9 @@ def train(args: argparse.Namespace) -> None:
             best = miou
             save_atomic({"model": model.state_dict(), "epoch": epoch, "miou": miou, "ious": ious,
                          "long_side": args.long_side, "train_sites": [str(s) for s in args.train],
-                         "val_sites": [str(s) for s in args.val], "images": len(train_pairs)}, best_path)  # fmt: skip
+                         "val_sites": [str(s) for s in args.val], "images": len(train_pairs),
+                         "init": str(args.init.name) if args.init else None,
+                         "minutes": spent / 60}, best_path)  # fmt: skip
         save_atomic({"model": model.state_dict(), "optimiser": optimiser.state_dict(), "epoch": epoch, "best": best,
                      "seconds": spent}, last)  # fmt: skip
     if best_path.is_file() and len(monitor_pairs) < len(val_pairs):
@@ -321,6 +335,8 @@ def export(checkpoint: Path, out: Path) -> None:
         "two U-Net steps to full resolution (stride-2 stem features, then the image)",
         "training_data": f"{state.get('images')} rendered images of synthetic sites (scripts/make_training_sites.py), "
         f"seeds {site_names(state.get('train_sites'))}",
+        "fine_tuned_from": state.get("init"),
+        "training_minutes_this_run": state.get("minutes"),
         "held_out": {
             "sites": site_names(state.get("val_sites")),
             "iou": {classes[int(k)].name: v for k, v in state["ious"].items()},
@@ -355,6 +371,8 @@ def main() -> None:
     parser.add_argument("--precision", choices=("bf16", "fp32"), default="bf16",
                         help="training arithmetic (evaluation and export are float32)")  # fmt: skip
     parser.add_argument("--resume", action="store_true")
+    parser.add_argument("--init", type=Path, default=None, metavar="FLOAT_ONNX",
+                        help="start from an exported float model of this network (fine-tuning)")  # fmt: skip
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu",
                         help="torch device (default: cuda when there is one)")  # fmt: skip
     args = parser.parse_args()
