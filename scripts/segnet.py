@@ -100,9 +100,10 @@ def load_folded_onnx(model: SegNet, path: str) -> None:
 
     The export folds each batch norm into the convolution before it, so the file holds one weight and one
     bias per convolution. They go into the convolutions in the order the network runs them (which is the
-    order of the ONNX graph's Conv nodes, checked by shape), and each folded batch norm becomes the identity
-    plus that bias. Fine-tuning from here must keep the batch norms in eval mode (`freeze_batch_norm`):
-    their running statistics are those of the folded weights. The per-class logit offsets the calibration
+    order of the ONNX graph's Conv nodes, checked by shape), and each folded batch norm (the module the
+    network runs right after a convolution without bias) becomes the identity plus that bias. Fine-tuning
+    from here must keep the batch norms in eval mode (`freeze_batch_norm`): their running statistics are
+    those of the folded weights. The per-class logit offsets the calibration
     added after the head are not taken: training learns raw logits, and the offsets are fitted again after.
     """
     import onnx
@@ -111,16 +112,17 @@ def load_folded_onnx(model: SegNet, path: str) -> None:
     graph = onnx.load(path).graph
     weights = {i.name: numpy_helper.to_array(i) for i in graph.initializer}
     convs = [n for n in graph.node if n.op_type == "Conv"]
-    order: list[str] = []
+    ran: list[str] = []  # convolutions and batch norms, in the order the network runs them
     modules = dict(model.named_modules())
-    hooks = [m.register_forward_pre_hook(lambda _m, _x, name=name: order.append(name))
-             for name, m in modules.items() if isinstance(m, nn.Conv2d)]  # fmt: skip
+    hooks = [m.register_forward_pre_hook(lambda _m, _x, name=name: ran.append(name))
+             for name, m in modules.items() if isinstance(m, (nn.Conv2d, nn.BatchNorm2d))]  # fmt: skip
     was_training = model.training
     model.eval()
     with torch.no_grad():
         model(torch.zeros(1, 3, 64, 64))
     for hook in hooks:
         hook.remove()
+    order = [name for name in ran if isinstance(modules[name], nn.Conv2d)]
     if len(order) != len(convs):
         raise ValueError(f"{path}: {len(convs)} convolutions, this network has {len(order)}")
     with torch.no_grad():
@@ -134,11 +136,10 @@ def load_folded_onnx(model: SegNet, path: str) -> None:
             if conv.bias is not None:
                 conv.bias.copy_(bias)
                 continue
-            parent, _, index = name.rpartition(".")
-            if name.endswith(("conv1", "conv2")):
-                norm = modules[name[:-5] + "bn" + name[-1]]
-            else:  # stem.0 -> stem.1, down.0 -> down.1, smooth.0 -> smooth.1, refine_half.0 -> .1
-                norm = modules[f"{parent}.{int(index) + 1}"]
+            after = ran.index(name) + 1
+            norm = modules[ran[after]] if after < len(ran) else None
+            if not isinstance(norm, nn.BatchNorm2d):
+                raise ValueError(f"{path}: {name} has no bias and no batch norm after it")
             norm.weight.fill_(1.0)
             norm.bias.copy_(bias)
             norm.running_mean.zero_()

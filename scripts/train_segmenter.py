@@ -172,6 +172,7 @@ def evaluate(
     model: SegNet, pairs: list[tuple[Path, Path]], long_side: int, class_ids: list[int], device: str = "cpu"
 ) -> dict[int, float]:
     """IoU per class over all validation pixels, at the size the model will run at."""
+    modes = [(module, module.training) for module in model.modules()]  # frozen batch norms stay frozen after
     model.eval()
     predicted, truth = [], []
     with torch.no_grad():
@@ -183,9 +184,8 @@ def evaluate(
             logits = model(to_tensor([padded]).to(device))[0, :, :h, :w]
             predicted.append(np.asarray(class_ids, np.uint8)[logits.argmax(0).cpu().numpy()])
             truth.append(label)
-    model.train()
-    if getattr(model, "frozen_batch_norm", False):
-        freeze_batch_norm(model)
+    for module, training in modes:
+        module.training = training
     return iou_per_class(np.concatenate([p.ravel() for p in predicted]), np.concatenate([t.ravel() for t in truth]),
                          class_ids)  # fmt: skip
 
@@ -223,7 +223,6 @@ def train(args: argparse.Namespace) -> None:
     model = SegNet(len(class_ids))
     if args.init:
         load_folded_onnx(model, str(args.init))
-        model.frozen_batch_norm = True
         freeze_batch_norm(model)
         print(f"starting from {args.init} (batch norms frozen)")
     model = model.to(args.device, memory_format=torch.channels_last)
